@@ -1,0 +1,44 @@
+# hilserve: `make demo` runs the main job on the embedded defaults, `make test` runs the tests.
+# Both bootstrap everything they need: uv (into .tools/), the virtualenv (.venv/) and the
+# locked dependencies (uv.lock). Python 3.12 comes from .python-version (pyenv or uv).
+
+UV      := .tools/bin/uv
+VENV    := .venv
+BIN     := $(VENV)/bin
+STEPS   ?= 30000
+DEMOS   ?= data/demos/lift
+RUN     ?= runs/lift
+
+.PHONY: setup demo test lint format bench clean
+
+$(UV):
+	python3 -m venv .tools
+	.tools/bin/pip install --quiet --disable-pip-version-check uv
+
+$(VENV)/.synced: pyproject.toml uv.lock | $(UV)
+	$(UV) sync --frozen
+	touch $@
+
+setup: $(VENV)/.synced
+
+demo: setup
+	$(BIN)/hilserve demos record --task lift --episodes 20 --out $(DEMOS) --overwrite
+	$(BIN)/hilserve train --task lift --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: setup
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: lint
+	$(BIN)/pytest
+
+bench: setup
+	$(BIN)/python -m benchmarks.learner_speed
+	$(BIN)/python -m benchmarks.buffer_speed
+
+clean:
+	rm -rf $(VENV) .tools

@@ -1,0 +1,77 @@
+"""Learner speed: SAC gradient updates per second on one CPU thread, side by side with
+stable-baselines3's ``SAC.train()`` and LeRobot 0.6's SAC update at the same sizes
+(batch 256, [256, 256], 2 critics, obs 60, action 7). Each update includes drawing its batch.
+
+    .venv/bin/python -m benchmarks.learner_speed [--rounds 5] [--seconds 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from benchmarks.common import print_table, side_by_side
+from benchmarks.peers import lerobot_sac_update, sb3_sac_train
+from learners.buffer import MixedSampler, ReplayBuffer
+from learners.sac import SAC, SACConfig
+
+OBS, ACT, BATCH, HIDDEN = 60, 7, 256, (256, 256)
+
+
+def hilserve_update(**cfg) -> callable:
+    """One hilserve SAC update (UTD 1: critic, actor, temperature, Polyak) with its batch
+    drawn 50/50 from an online and an offline buffer of 10,000 random transitions each."""
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(hidden=HIDDEN, batch_size=BATCH, **cfg))
+    rng = np.random.default_rng(0)
+    bufs = []
+    for seed in (0, 1):
+        buf = ReplayBuffer(100_000, OBS, ACT, seed=seed)
+        n = 10_000
+        o = rng.normal(size=(n, OBS)).astype(np.float32)
+        buf.extend(
+            o,
+            rng.uniform(-1, 1, (n, ACT)),
+            rng.normal(size=n),
+            o,
+            rng.random(n) < 0.005,
+            np.zeros(n),
+        )
+        bufs.append(buf)
+    sampler = MixedSampler(bufs[0], bufs[1], BATCH)
+    return lambda: sac.update(sampler.sample)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--json", help="also write the results here")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    contenders = {
+        "stable-baselines3 SAC.train": sb3_sac_train(OBS, ACT, HIDDEN, BATCH),
+        "lerobot 0.6 SACAlgorithm.update": lerobot_sac_update(OBS, ACT, HIDDEN, 2, BATCH),
+        "hilserve (no LayerNorm, = SB3 nets)": hilserve_update(layer_norm=False, bc_alpha=0.0),
+        "hilserve default (LayerNorm, BC term)": hilserve_update(),
+        "hilserve bf16 autocast (no LN)": hilserve_update(
+            layer_norm=False, bc_alpha=0.0, precision="bf16"
+        ),
+    }
+    res = side_by_side(contenders, "stable-baselines3 SAC.train", args.rounds, args.seconds)
+    print_table(
+        "SAC updates/s, batch 256, [256,256], 2 critics, obs 60, act 7, 1 thread",
+        res,
+        "updates",
+        "SB3",
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""Lift sample efficiency: SAC + 20 scripted demos (RLPD mixing, BC pre-training, TD3+BC term)
+beside SAC from scratch and BC on the same demos, several seeds, two runs at a time.
+
+    .venv/bin/python -m benchmarks.learning --out runs/bench/learning [--seeds 0 1 2] [--steps 30000]
+    .venv/bin/python -m benchmarks.learning --out runs/bench/ablation --methods ablations --seeds 0
+
+Writes per-run directories, ``results.json``, ``results.md`` (the table for docs/BENCHMARKS.md)
+and ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import time
+from pathlib import Path
+
+# name -> (algo, use demos, TrainConfig overrides, SACConfig overrides)
+METHODS: dict[str, tuple[str, bool, dict, dict]] = {
+    "sac+demos": ("sac", True, {}, {}),
+    "sac scratch": (
+        "sac",
+        False,
+        {"pretrain_steps": 0, "random_steps": 1000, "learning_starts": 1000},
+        {"bc_alpha": 0.0},
+    ),
+    "bc": ("bc", True, {}, {}),
+}
+ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
+    "sac+demos (default)": METHODS["sac+demos"],
+    "- BC term (bc_alpha 0)": ("sac", True, {}, {"bc_alpha": 0.0}),
+    "- BC pre-training": ("sac", True, {"pretrain_steps": 0}, {}),
+    "- LayerNorm critics": ("sac", True, {}, {"layer_norm": False}),
+    "+ IBRL BC proposal": ("sac", True, {}, {"bc_proposal": True}),
+    "+ 10 critics, subset 2": ("sac", True, {}, {"num_critics": 10, "critic_subset": 2}),
+}
+
+
+def _run(job: dict) -> dict:
+    import torch
+
+    from learners.bc import BCConfig
+    from learners.sac import SACConfig
+    from learners.trainer import TrainConfig, train
+
+    torch.set_num_threads(1)
+    algo, use_demos, tkw, skw = job["method"]
+    cfg = TrainConfig(
+        task="lift",
+        algo=algo,
+        demos=[job["demos"]] if use_demos else [],
+        steps=job["bc_steps"] if algo == "bc" else job["steps"],
+        seed=job["seed"],
+        eval_every=job["bc_eval_every"] if algo == "bc" else job["eval_every"],
+        eval_episodes=job["episodes"],
+        final_eval_episodes=job["episodes"],
+        sac=SACConfig(**skw),
+        bc=BCConfig(steps=job["bc_steps"]),
+        **tkw,
+    )
+    t = time.time()
+    summary = train(cfg, job["dir"], progress=False)
+    summary["name"], summary["seed"], summary["dir"] = job["name"], job["seed"], job["dir"]
+    summary["wall_s"] = time.time() - t
+    print(f"[{time.strftime('%H:%M:%S')}] {job['name']} seed {job['seed']}: final {summary['final_eval']['success_rate']:.2f}"
+          f" steps_to_90 {summary.get('steps_to_90')} ({summary['wall_s']:.0f}s)", flush=True)  # fmt: skip
+    return summary
+
+
+def _evals(run_dir: str) -> list[dict]:
+    from learners.trainer import read_metrics
+
+    return [r for r in read_metrics(Path(run_dir) / "metrics.jsonl") if r["kind"] == "eval"]
+
+
+def _stays(
+    evals: list[dict], step: int | None, threshold: float = 0.9, slack: float = 0.1
+) -> bool | None:
+    """After first reaching the threshold, does every later evaluation stay within ``slack``?"""
+    if step is None:
+        return None
+    return all(e["success_rate"] >= threshold - slack for e in evals if e["step"] >= step)
+
+
+def summarise(results: list[dict], names: list[str]) -> str:
+    rows = [
+        "| method | seeds | env steps to >= 90% (median; per seed) | final success (median) | "
+        "peak success | stays >= 80% after | cycle time (s) | wall-clock per run (median) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        rs = [r for r in results if r["name"] == name]
+        if not rs:
+            continue
+        evs = [_evals(r["dir"]) for r in rs]
+        steps = [r.get("steps_to_90") for r in rs]
+        reached = [s for s in steps if s is not None]
+        med = (
+            f"{statistics.median(steps):,.0f}"
+            if len(reached) == len(steps)
+            else (f"{len(reached)}/{len(steps)} reached" if reached else "not reached")
+        )
+        per_seed = ", ".join("-" if s is None else f"{s:,}" for s in steps)
+        final = statistics.median(r["final_eval"]["success_rate"] for r in rs)
+        peak = statistics.median(max(e["success_rate"] for e in ev) for ev in evs)
+        stays = [_stays(ev, s) for ev, s in zip(evs, steps, strict=True)]
+        stays_txt = (
+            "-"
+            if all(s is None for s in stays)
+            else f"{sum(bool(s) for s in stays)}/{len(reached)}"
+        )
+        cycles = [r["final_eval"]["cycle_time_s"] for r in rs if r["final_eval"]["cycle_time_s"]]
+        cyc = f"{statistics.median(cycles):.2f}" if cycles else "-"
+        wall = statistics.median(r["wall_s"] for r in rs)
+        rows.append(
+            f"| {name} | {len(rs)} | {med} ({per_seed}) | {final:.0%} | {peak:.0%} | {stays_txt} | {cyc} | {wall / 60:.1f} min |"
+        )
+    return "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--out", default="runs/bench/learning")
+    ap.add_argument("--methods", default="main", help="main | ablations | comma-separated names")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--steps", type=int, default=30_000)
+    ap.add_argument("--eval-every", type=int, default=2_500)
+    ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes")
+    ap.add_argument("--bc-steps", type=int, default=20_000)
+    ap.add_argument(
+        "--demos", default=None, help="dataset root (default: record 20 into OUT/demos)"
+    )
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+
+    table = {"main": METHODS, "ablations": ABLATIONS}.get(args.methods)
+    if table is None:
+        table = {n: {**METHODS, **ABLATIONS}[n] for n in args.methods.split(",")}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    demos = args.demos or str(out / "demos")
+    if not Path(demos, "meta", "info.json").exists():
+        from demos.dataset import record_demos
+
+        print(record_demos("lift", 20, demos, noise=0.1, seed=0))
+    jobs = [
+        {
+            "name": name,
+            "method": m,
+            "seed": seed,
+            "demos": demos,
+            "steps": args.steps,
+            "eval_every": args.eval_every,
+            "episodes": args.episodes,
+            "bc_steps": args.bc_steps,
+            "bc_eval_every": max(args.bc_steps // 8, 1),
+            "dir": str(out / f"{name.replace(' ', '_')}_s{seed}"),
+        }
+        for seed in args.seeds
+        for name, m in table.items()
+    ]
+    # Longest first so the two workers finish together; BC runs are short.
+    jobs.sort(key=lambda j: j["method"][0] == "bc")
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        results = pool.map(_run, jobs, chunksize=1)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    md = summarise(results, list(table))
+    (out / "results.md").write_text(md + "\n")
+    from learners.plots import plot_curves
+
+    groups = {
+        name: [Path(r["dir"]) / "metrics.jsonl" for r in results if r["name"] == name]
+        for name in table
+    }
+    plot_curves(
+        groups,
+        out / "curves.png",
+        title="lift, 20 scripted demos: deterministic eval success (median, range)",
+    )
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

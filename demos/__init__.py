@@ -1,0 +1,1 @@
+"""hilserve demos package."""

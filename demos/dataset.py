@@ -1,0 +1,306 @@
+"""LeRobot (v3.0) datasets: record scripted demonstrations, read any matching dataset back.
+
+Writing goes through lerobot's own ``LeRobotDataset.create / add_frame / save_episode /
+finalize``; reading opens the dataset with ``LeRobotDataset`` and takes whole columns from its
+Arrow table (per-item ``__getitem__`` costs ~1 ms a frame).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from robot_io.tasks import TaskSpec, get_task
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+STATE, ACTION = "observation.state", "action"
+REWARD, DONE, SUCCESS = "next.reward", "next.done", "next.success"
+IMAGE_PREFIX = "observation.images."
+
+
+class DatasetMismatchError(ValueError):
+    """A dataset does not fit a task spec; the message names the feature."""
+
+
+def lerobot_features(spec: TaskSpec, cameras: tuple[str, ...] = (), image_size: int = 128) -> dict:
+    """LeRobot feature dict for a task: the spec decides names, shapes and dtypes."""
+    feats = {
+        STATE: {"dtype": "float32", "shape": (spec.obs_dim,), "names": spec.obs_names},
+        ACTION: {"dtype": "float32", "shape": (spec.action_dim,), "names": list(spec.action_names)},
+        REWARD: {"dtype": "float32", "shape": (1,), "names": None},
+        DONE: {"dtype": "bool", "shape": (1,), "names": None},
+        SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    for cam in cameras:
+        feats[IMAGE_PREFIX + cam] = {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channel"],
+        }
+    return feats
+
+
+@dataclass
+class Transitions:
+    """Flat arrays of (s, a, r, s', done) with one row per transition.
+
+    ``done`` is the terminal flag used for bootstrapping (success under termination), not the
+    end of the episode: a transition cut by the horizon is not terminal.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray
+    is_intervention: np.ndarray
+    episode_index: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(np.unique(self.episode_index))
+
+    @classmethod
+    def concat(cls, parts: list[Transitions]) -> Transitions:
+        return cls(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__)
+        )
+
+
+@dataclass
+class RecordReport:
+    path: Path
+    episodes: int
+    attempts: int
+    frames: int
+    success_rate: float
+
+
+def record_demos(
+    task: str | TaskSpec,
+    episodes: int,
+    out: str | Path,
+    noise: float = 0.0,
+    seed: int = 0,
+    reward: Literal["sparse", "dense"] = "sparse",
+    cameras: tuple[str, ...] = (),
+    keep_failures: bool = False,
+    overwrite: bool = False,
+    repo_id: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> RecordReport:
+    """Roll out the task's scripted expert and write a LeRobot v3.0 dataset.
+
+    Args:
+        task: registered task name or spec.
+        episodes: number of episodes to keep.
+        out: dataset root (created; must not exist unless ``overwrite``).
+        noise: std of Gaussian action noise on the arm (varied demos; failures are dropped).
+        seed: first episode seed; episode k of the attempts uses ``seed + k``.
+        reward: reward written to ``next.reward``.
+        cameras: robosuite cameras to store as images (slow on CPU; off by default).
+        keep_failures: also keep episodes in which the expert failed.
+        overwrite: replace an existing dataset at ``out``.
+        repo_id: LeRobot repo id stored in the metadata (default ``local/<task>_demos``).
+        progress: called with (kept, attempts) after every episode.
+    """
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from demos.experts import make_expert
+    from robot_io.tasks import make_env
+
+    datasets.disable_progress_bars()  # one bar per episode otherwise; the caller shows progress
+    spec = get_task(task) if isinstance(task, str) else task
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+        shutil.rmtree(out)
+    env = make_env(spec, reward=reward, terminate_on_success=True, cameras=cameras)
+    expert = make_expert(env, noise=noise, seed=seed)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id or f"local/{spec.name}_demos",
+        fps=int(spec.control_freq),
+        features=lerobot_features(spec, cameras),
+        root=out,
+        robot_type=spec.robot.lower(),
+        use_videos=False,
+    )
+    kept = attempts = frames = 0
+    max_attempts = 10 * episodes + 10
+    try:
+        while kept < episodes and attempts < max_attempts:
+            obs = env.reset(seed=seed + attempts)
+            expert.reset()
+            attempts += 1
+            buf = []
+            while True:
+                action = expert.act(obs)
+                image = {IMAGE_PREFIX + c: env.render(c) for c in cameras}
+                r = env.step(action)
+                buf.append((obs, action, r, image))
+                obs = r.obs
+                if r.terminated or r.truncated:
+                    break
+            if not (r.success or keep_failures):
+                if progress:
+                    progress(kept, attempts)
+                continue
+            for o, a, step, image in buf:
+                ds.add_frame(
+                    {
+                        STATE: o,
+                        ACTION: a,
+                        REWARD: np.array([step.reward], dtype=np.float32),
+                        DONE: np.array([step.terminated or step.truncated]),
+                        SUCCESS: np.array([step.success]),
+                        "task": spec.description,
+                        **image,
+                    }
+                )
+            ds.save_episode()
+            kept += 1
+            frames += len(buf)
+            if progress:
+                progress(kept, attempts)
+    finally:
+        ds.finalize()
+        env.close()
+    if kept < episodes:
+        raise RuntimeError(f"expert kept {kept}/{episodes} episodes in {attempts} attempts")
+    return RecordReport(out, kept, attempts, frames, kept / attempts)
+
+
+def _check_feature(
+    features: dict, key: str, shape: tuple[int, ...], names: list[str] | None, where: str
+):
+    if key not in features:
+        raise DatasetMismatchError(
+            f"{where}: missing feature {key!r} (has {sorted(k for k in features if not k.startswith('observation.images'))})"
+        )
+    ft = features[key]
+    if tuple(ft["shape"]) != shape:
+        raise DatasetMismatchError(
+            f"{where}: feature {key!r} has shape {tuple(ft['shape'])}, task expects {shape}"
+        )
+    if ft["dtype"] not in ("float32", "float64"):
+        raise DatasetMismatchError(
+            f"{where}: feature {key!r} has dtype {ft['dtype']}, task expects float32"
+        )
+    got = ft.get("names")
+    if names is not None and isinstance(got, list) and got and got != names:
+        bad = (
+            next(i for i, (a, b) in enumerate(zip(got, names, strict=False)) if a != b)
+            if len(got) == len(names)
+            else None
+        )
+        detail = (
+            f"element {bad} is {got[bad]!r}, task expects {names[bad]!r}"
+            if bad is not None
+            else "different names"
+        )
+        raise DatasetMismatchError(
+            f"{where}: feature {key!r} names do not match the task ({detail})"
+        )
+
+
+def check_features(features: dict, spec: TaskSpec, where: str = "dataset") -> None:
+    """Raise :class:`DatasetMismatchError` naming the first feature that does not fit ``spec``."""
+    _check_feature(features, STATE, (spec.obs_dim,), spec.obs_names, where)
+    _check_feature(features, ACTION, (spec.action_dim,), list(spec.action_names), where)
+    for key in (REWARD,):
+        if key not in features:
+            raise DatasetMismatchError(f"{where}: missing feature {key!r}")
+
+
+def _column(table, key: str, dtype) -> np.ndarray:
+    """One feature as an (n, d) array, straight from the Arrow table."""
+    import pyarrow as pa
+
+    col = table.column(key).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+        values = col.flatten().to_numpy(zero_copy_only=False)
+    else:
+        values = col.to_numpy(zero_copy_only=False)
+    return np.asarray(values, dtype=dtype).reshape(len(col), -1)
+
+
+def load_transitions(
+    path: str | Path,
+    task: str | TaskSpec,
+    reward: Literal["sparse", "dataset"] = "sparse",
+    is_intervention: bool = False,
+) -> Transitions:
+    """Read a LeRobot dataset into transitions for ``task``.
+
+    Args:
+        path: dataset root.
+        task: the spec the dataset must match (feature names, shapes, action bounds).
+        reward: ``sparse`` recomputes the reward from ``next.success`` when present (so a
+            dense-reward dataset can seed a sparse-reward learner); ``dataset`` keeps
+            ``next.reward`` as stored.
+        is_intervention: flag every transition as a human intervention.
+
+    The last frame of an episode that did not end in a terminal state has no successor in
+    the dataset and is dropped.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    spec = get_task(task) if isinstance(task, str) else task
+    path = Path(path)
+    if not (path / "meta" / "info.json").exists():
+        raise DatasetMismatchError(f"{path}: not a LeRobot dataset (no meta/info.json)")
+    ds = LeRobotDataset(repo_id=f"local/{path.name}", root=path, video_backend="pyav")
+    check_features(ds.features, spec, where=str(path))
+    table = ds.hf_dataset.data.table
+    obs = _column(table, STATE, np.float32)
+    act = _column(table, ACTION, np.float32)
+    ep = np.asarray(table.column("episode_index").to_numpy(), dtype=np.int64)
+    n = len(obs)
+    if not np.isfinite(obs).all():
+        raise DatasetMismatchError(f"{path}: feature {STATE!r} has NaN or Inf values")
+    if not np.isfinite(act).all():
+        raise DatasetMismatchError(f"{path}: feature {ACTION!r} has NaN or Inf values")
+    if (act < spec.action_low - 1e-6).any() or (act > spec.action_high + 1e-6).any():
+        raise DatasetMismatchError(
+            f"{path}: feature {ACTION!r} leaves the task bounds [{spec.action_low}, {spec.action_high}]"
+            f" (min {act.min():.3f}, max {act.max():.3f})"
+        )
+    stored_reward = _column(table, REWARD, np.float32)[:, 0]
+    last = np.ones(n, dtype=bool)
+    last[:-1] = ep[1:] != ep[:-1]
+    ended = _column(table, DONE, bool)[:, 0] if DONE in ds.features else last
+    if SUCCESS in ds.features:
+        success = _column(table, SUCCESS, bool)[:, 0]
+        terminal = ended & success
+    else:
+        success, terminal = None, ended & last
+    r = (
+        success.astype(np.float32)
+        if (reward == "sparse" and success is not None)
+        else stored_reward
+    )
+    next_obs = np.empty_like(obs)
+    next_obs[:-1] = obs[1:]
+    next_obs[last] = obs[last]
+    keep = ~last | terminal
+    return Transitions(
+        obs=obs[keep],
+        action=act[keep],
+        reward=r[keep],
+        next_obs=next_obs[keep],
+        done=terminal[keep].astype(np.float32),
+        is_intervention=np.full(int(keep.sum()), is_intervention),
+        episode_index=ep[keep],
+    )

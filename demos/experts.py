@@ -1,0 +1,235 @@
+"""Scripted experts: one phase machine per task, acting on the flat state observation.
+
+Each expert reads only the observation named by the task spec (plus constants of the scene,
+such as the goal bin), so the same code can run behind the zenoh link as a simulated human.
+Actions are OSC pose deltas in [-1, 1]: a position action of 1 moves the target 5 cm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_io.tasks import TaskSpec
+
+OPEN, CLOSE = -1.0, 1.0
+POS_SCALE = 0.05  # metres per unit of position action (robosuite OSC_POSE output_max)
+
+
+def _yaw_from_quat(q: np.ndarray) -> float:
+    """Yaw (rotation about world z) of an xyzw quaternion."""
+    x, y, z, w = q
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _wrap(angle: float, period: float) -> float:
+    """Wrap to [-period/2, period/2)."""
+    return (angle + period / 2) % period - period / 2
+
+
+def move_toward(eef: np.ndarray, target: np.ndarray, gain: float = 1.5) -> np.ndarray:
+    return np.clip(gain * (target - eef) / POS_SCALE, -1.0, 1.0)
+
+
+@dataclass
+class _Phase:
+    name: str
+    steps: int = 0
+
+
+class ScriptedExpert:
+    """Base class: a phase machine with optional Gaussian action noise.
+
+    Args:
+        spec: the task.
+        noise: std of Gaussian noise added to the arm part of every action.
+        seed: seed of the noise generator.
+    """
+
+    def __init__(self, spec: TaskSpec, noise: float = 0.0, seed: int | None = None):
+        self.spec = spec
+        self.noise = noise
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = _Phase(self.phases[0])
+
+    phases: tuple[str, ...] = ()
+
+    def _goto(self, name: str) -> None:
+        self.phase = _Phase(name)
+
+    def _policy(self, o: dict[str, np.ndarray]) -> np.ndarray:
+        raise NotImplementedError
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        a = self._policy(self.spec.split_obs(obs))
+        self.phase.steps += 1
+        if self.noise > 0:
+            a[:6] += self.rng.normal(0.0, self.noise, size=6)
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    # -- shared primitives -------------------------------------------------------------------
+    def _yaw_action(
+        self, eef_quat: np.ndarray, obj_quat: np.ndarray | None, period: float
+    ) -> float:
+        if obj_quat is None:
+            return 0.0
+        err = _wrap(_yaw_from_quat(obj_quat) - _yaw_from_quat(eef_quat), period)
+        return float(np.clip(3.0 * err, -1.0, 1.0))
+
+    def _pick(
+        self,
+        o: dict[str, np.ndarray],
+        obj: np.ndarray,
+        obj_quat: np.ndarray | None,
+        grasp_dz: float = 0.0,
+    ) -> np.ndarray | None:
+        """Approach, descend and grasp ``obj``; returns None once the object is held."""
+        eef, a = o["robot0_eef_pos"], np.zeros(7)
+        p = self.phase
+        if p.name == "approach":
+            target = obj + np.array([0, 0, 0.08])
+            a[:3] = move_toward(eef, target)
+            a[5] = self._yaw_action(o["robot0_eef_quat"], obj_quat, np.pi / 2)
+            a[6] = OPEN
+            if (
+                np.linalg.norm((target - eef)[:2]) < 0.008 and abs(target[2] - eef[2]) < 0.02
+            ) or p.steps > 60:
+                self._goto("descend")
+            return a
+        if p.name == "descend":
+            target = obj + np.array([0, 0, grasp_dz])
+            a[:3] = move_toward(eef, target)
+            a[5] = self._yaw_action(o["robot0_eef_quat"], obj_quat, np.pi / 2)
+            a[6] = OPEN
+            if np.linalg.norm(target - eef) < 0.008 or p.steps > 40:
+                self._goto("grasp")
+            return a
+        if p.name == "grasp":
+            a[:3] = move_toward(eef, obj + np.array([0, 0, grasp_dz]))
+            a[6] = CLOSE
+            if p.steps >= 6:
+                self._goto("lift")
+            return a
+        return None
+
+
+class LiftExpert(ScriptedExpert):
+    """Lift: approach above the cube, descend, grasp, lift."""
+
+    phases = ("approach", "descend", "grasp", "lift")
+
+    def _policy(self, o):
+        a = self._pick(o, o["cube_pos"], o["cube_quat"])
+        if a is not None:
+            return a
+        a = np.zeros(7)
+        a[:3] = move_toward(o["robot0_eef_pos"], o["cube_pos"] + np.array([0, 0, 0.12]))
+        a[:2] = 0.0
+        a[6] = CLOSE
+        return a
+
+
+class StackExpert(ScriptedExpert):
+    """Stack: pick cube A, carry it above cube B, lower it on top, release, back off."""
+
+    phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+
+    def _policy(self, o):
+        a = self._pick(o, o["cubeA_pos"], o["cubeA_quat"])
+        if a is not None:
+            return a
+        eef, a = o["robot0_eef_pos"], np.zeros(7)
+        a_pos, b_pos = o["cubeA_pos"], o["cubeB_pos"]
+        offset = eef - a_pos  # keep the grasp offset when carrying
+        p = self.phase
+        a[6] = CLOSE
+        if p.name == "lift":
+            target = np.array([a_pos[0], a_pos[1], b_pos[2] + 0.10]) + offset
+            a[:3] = move_toward(eef, target)
+            if a_pos[2] > b_pos[2] + 0.07 or p.steps > 30:
+                self._goto("carry")
+        elif p.name == "carry":
+            target = np.array([b_pos[0], b_pos[1], b_pos[2] + 0.10]) + offset
+            a[:3] = move_toward(eef, target)
+            if np.linalg.norm((b_pos - a_pos)[:2]) < 0.006 or p.steps > 60:
+                self._goto("lower")
+        elif p.name == "lower":
+            target = np.array([b_pos[0], b_pos[1], b_pos[2] + 0.047]) + offset
+            a[:3] = move_toward(eef, target, gain=1.0)
+            if a_pos[2] - b_pos[2] < 0.05 or p.steps > 40:
+                self._goto("release")
+        elif p.name == "release":
+            a[6] = OPEN
+            if p.steps >= 6:
+                self._goto("retreat")
+        else:
+            a[:3] = move_toward(eef, np.array([eef[0], eef[1], b_pos[2] + 0.15]))
+            a[6] = OPEN
+        return a
+
+
+class PickPlaceCanExpert(ScriptedExpert):
+    """PickPlace (can): pick the can, carry it over its bin, lower, release, back off.
+
+    Args:
+        goal: world position of the centre of the can's target bin cell.
+    """
+
+    phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+
+    def __init__(
+        self, spec: TaskSpec, goal: np.ndarray, noise: float = 0.0, seed: int | None = None
+    ):
+        self.goal = np.asarray(goal, dtype=np.float64)
+        super().__init__(spec, noise, seed)
+
+    def _policy(self, o):
+        a = self._pick(o, o["Can_pos"], None, grasp_dz=0.0)
+        if a is not None:
+            return a
+        eef, a = o["robot0_eef_pos"], np.zeros(7)
+        can = o["Can_pos"]
+        offset = eef - can
+        p = self.phase
+        a[6] = CLOSE
+        carry_z = self.goal[2] + 0.20
+        if p.name == "lift":
+            a[:3] = move_toward(eef, np.array([can[0], can[1], carry_z]) + offset)
+            if can[2] > carry_z - 0.03 or p.steps > 40:
+                self._goto("carry")
+        elif p.name == "carry":
+            a[:3] = move_toward(eef, np.array([self.goal[0], self.goal[1], carry_z]) + offset)
+            if np.linalg.norm((self.goal - can)[:2]) < 0.015 or p.steps > 80:
+                self._goto("lower")
+        elif p.name == "lower":
+            a[:3] = move_toward(
+                eef, np.array([self.goal[0], self.goal[1], self.goal[2] + 0.10]) + offset
+            )
+            if can[2] < self.goal[2] + 0.12 or p.steps > 30:
+                self._goto("release")
+        elif p.name == "release":
+            a[6] = OPEN
+            if p.steps >= 6:
+                self._goto("retreat")
+        else:
+            a[:3] = move_toward(eef, np.array([eef[0], eef[1], self.goal[2] + 0.30]))
+            a[6] = OPEN
+        return a
+
+
+def make_expert(env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
+    """The scripted expert for ``env``'s task (a :class:`robot_io.tasks.TaskEnv`)."""
+    name = env.spec.name
+    if name == "lift":
+        return LiftExpert(env.spec, noise, seed)
+    if name == "stack":
+        return StackExpert(env.spec, noise, seed)
+    if name == "pick_place_can":
+        raw = env.env
+        goal = np.array(raw.target_bin_placements[raw.object_id], dtype=np.float64)
+        return PickPlaceCanExpert(env.spec, goal, noise, seed)
+    raise KeyError(f"no scripted expert for task {name!r}")

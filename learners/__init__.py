@@ -1,0 +1,1 @@
+"""hilserve learners package."""

@@ -1,0 +1,114 @@
+"""Atomic checkpoints: actor and critics saved apart, the actor exportable on its own.
+
+A checkpoint is a directory::
+
+    step_000100/
+      actor.pt        actor state_dict (all a deployment needs, with meta.json)
+      critic.pt       critic ensemble + target critics
+      train_state.pt  optimizers, temperature, counters, RNG states, buffers if asked
+      meta.json       task, configs, step, versions
+
+It is written to a temporary sibling directory, every file fsynced, then renamed into place,
+so a crash never leaves a half-written checkpoint under the final name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from learners.networks import TanhGaussianActor
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write(path: Path, obj: Any) -> None:
+    with open(path, "wb") as f:
+        if isinstance(obj, (dict, list)) and path.suffix == ".json":
+            f.write(json.dumps(obj, indent=2).encode())
+        else:
+            torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save_checkpoint(root: str | Path, name: str, parts: dict[str, Any], meta: dict) -> Path:
+    """Write ``parts`` (``{"actor": state_dict, ...}``) and ``meta`` atomically to root/name."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / name
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=root))
+    try:
+        for part, obj in parts.items():
+            _write(tmp / f"{part}.pt", obj)
+        _write(tmp / "meta.json", meta)
+        _fsync_dir(tmp)
+        if final.exists():
+            old = root / f".{name}.old"
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+            tmp.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(final)
+        _fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    (root / "latest").unlink(missing_ok=True)
+    (root / "latest").symlink_to(name)
+    return final
+
+
+def load_checkpoint(
+    path: str | Path, parts: tuple[str, ...] = ("actor", "critic", "train_state")
+) -> dict:
+    path = Path(path)
+    if path.is_symlink() or path.name == "latest":
+        path = path.resolve()
+    out: dict[str, Any] = {"meta": json.loads((path / "meta.json").read_text())}
+    for part in parts:
+        f = path / f"{part}.pt"
+        if f.exists():
+            out[part] = torch.load(f, map_location="cpu", weights_only=False)
+    return out
+
+
+def latest_checkpoint(root: str | Path) -> Path | None:
+    link = Path(root) / "latest"
+    return link.resolve() if link.exists() else None
+
+
+def export_actor(actor: TanhGaussianActor, out: str | Path, meta: dict) -> Path:
+    """Write the actor alone for deployment: ``actor.safetensors`` + ``policy.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file(
+        {k: v.contiguous() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors")
+    )
+    (out / "policy.json").write_text(json.dumps({**meta, "actor": actor.config()}, indent=2))
+    return out
+
+
+def load_actor(path: str | Path) -> tuple[TanhGaussianActor, dict]:
+    """Load an exported actor (a directory written by :func:`export_actor`)."""
+    path = Path(path)
+    meta = json.loads((path / "policy.json").read_text())
+    c = meta["actor"]
+    actor = TanhGaussianActor(c["obs_dim"], c["action_dim"], c["hidden"], c["layer_norm"])
+    actor.load_state_dict(load_file(str(path / "actor.safetensors")))
+    actor.eval()
+    return actor, meta

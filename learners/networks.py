@@ -1,0 +1,153 @@
+"""Networks: a tanh-Gaussian actor and a critic ensemble fused into batched matmuls.
+
+The critic ensemble keeps every member's weights stacked as ``(E, in, out)`` tensors so that
+one ``baddbmm`` evaluates all members; it takes an explicit parameter list so the actor step
+can use detached critic weights (no weight gradients are computed there at all).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # CleanRL / SpinUp bounds for tanh-squashed log std
+
+
+def mlp(sizes: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
+    """Linear-ReLU stack (optionally Linear-LayerNorm-ReLU) with no activation on the output."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            if layer_norm:
+                layers.append(nn.LayerNorm(sizes[i + 1]))
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class TanhGaussianActor(nn.Module):
+    """pi(a|s) = tanh(N(mu(s), sigma(s))): the acting policy, kept apart from the critics.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size (actions in [-1, 1]).
+        hidden: hidden layer sizes.
+        layer_norm: LayerNorm after each hidden layer.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256),
+        layer_norm: bool = False,
+    ):
+        super().__init__()
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.hidden, self.layer_norm = tuple(hidden), layer_norm
+        self.net = mlp([obs_dim, *hidden, 2 * action_dim], layer_norm)
+
+    def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    def sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Reparameterised sample. Returns (action, log_prob, deterministic action)."""
+        mean, log_std = self.dist_params(obs)
+        std = log_std.exp()
+        u = mean + std * torch.randn_like(mean)
+        action = torch.tanh(u)
+        # log N(u) - log|d tanh(u)/du|, the latter in the stable form of SpinUp / CleanRL.
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return action, log_prob, torch.tanh(mean)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Deterministic action tanh(mu(s))."""
+        mean, _ = self.net(obs).chunk(2, dim=-1)
+        return torch.tanh(mean)
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True):
+        """One action for one numpy observation (batch 1, fp32, no autograd)."""
+        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        a = self(x) if deterministic else self.sample(x)[0]
+        return a[0].numpy()
+
+    def config(self) -> dict:
+        return {
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "hidden": list(self.hidden),
+            "layer_norm": self.layer_norm,
+        }
+
+
+class CriticEnsemble(nn.Module):
+    """E independent Q(s, a) networks evaluated together.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size.
+        hidden: hidden layer sizes.
+        num_members: ensemble size E.
+        layer_norm: LayerNorm (with per-member scale and shift) after each hidden layer, as
+            in RLPD (Ball et al. 2023).
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256),
+        num_members: int = 2,
+        layer_norm: bool = True,
+    ):
+        super().__init__()
+        self.num_members, self.layer_norm = num_members, layer_norm
+        sizes = [obs_dim + action_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self.ln_scales = nn.ParameterList()
+        self.ln_shifts = nn.ParameterList()
+        for i in range(len(sizes) - 1):
+            fan_in, fan_out = sizes[i], sizes[i + 1]
+            bound = 1 / math.sqrt(fan_in)  # nn.Linear's default init, per member
+            self.weights.append(
+                nn.Parameter(torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound))
+            )
+            self.biases.append(
+                nn.Parameter(torch.empty(num_members, 1, fan_out).uniform_(-bound, bound))
+            )
+            if layer_norm and i < len(sizes) - 2:
+                self.ln_scales.append(nn.Parameter(torch.ones(num_members, 1, fan_out)))
+                self.ln_shifts.append(nn.Parameter(torch.zeros(num_members, 1, fan_out)))
+
+    def param_groups(self) -> tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor]]:
+        return list(self.weights), list(self.biases), list(self.ln_scales), list(self.ln_shifts)
+
+    def forward(self, obs: Tensor, action: Tensor, params=None) -> Tensor:
+        """Q-values of every member, shape (E, B).
+
+        Args:
+            params: (weights, biases, ln_scales, ln_shifts) to use instead of this module's
+                own, e.g. detached ones for the actor loss.
+        """
+        w, b, g, s = params if params is not None else self.param_groups()
+        x = torch.cat([obs, action], dim=-1)
+        # First layer: (B, in) @ (E, in, h) broadcasts to (E, B, h) without copying x E times.
+        h = torch.matmul(x, w[0]) + b[0]
+        last = len(w) - 1
+        for i in range(last + 1):
+            if i > 0:
+                h = torch.baddbmm(b[i], h, w[i])
+            if i < last:
+                if self.layer_norm:
+                    h = F.layer_norm(h, h.shape[-1:]) * g[i] + s[i]
+                h = F.relu(h)
+        return h.squeeze(-1)

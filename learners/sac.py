@@ -1,0 +1,367 @@
+"""Soft Actor-Critic with RLPD-style demo mixing, a critic ensemble and an optional BC term.
+
+Layout follows LeRobot / TorchRL: the acting policy (:class:`TanhGaussianActor`) is apart from
+the learning state (critics, targets, temperature); each loss term is a small named function;
+:meth:`SAC.update` only orchestrates and returns named metrics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor
+
+from learners.bc import bc_mse, bc_nll
+from learners.buffer import Batch
+from learners.networks import CriticEnsemble, TanhGaussianActor
+
+
+@dataclass
+class SACConfig:
+    """SAC hyper-parameters; each default names where it comes from."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden sizes of actor and critics. SAC paper, SB3, CleanRL, HIL-SERL all use 256x256."""
+    num_critics: int = 2
+    """Critic ensemble size. 2 in SAC (clipped double Q); RLPD and REDQ use 10."""
+    critic_subset: int | None = None
+    """Members drawn at random for the target min (REDQ/RLPD: 2 of 10). None = min over all."""
+    layer_norm: bool = True
+    """LayerNorm in the critics. RLPD (Ball et al. 2023): the key to stable offline-data mixing."""
+    actor_layer_norm: bool = False
+    """LayerNorm in the actor. Off in SAC, SB3 and RLPD."""
+    gamma: float = 0.97
+    """Discount. 0.97 in HIL-SERL (short, success-terminated episodes); 0.99 in SAC/SB3."""
+    tau: float = 0.005
+    """Polyak rate of the target critics. SAC paper, SB3, CleanRL, RLPD."""
+    actor_lr: float = 3e-4
+    """Actor learning rate. SAC paper, SB3, CleanRL, HIL-SERL."""
+    critic_lr: float = 3e-4
+    """Critic learning rate. SAC paper, SB3, HIL-SERL (CleanRL uses 1e-3)."""
+    temperature_lr: float = 3e-4
+    """Temperature learning rate. SAC paper, SB3, HIL-SERL."""
+    init_temperature: float = 0.01
+    """Initial entropy temperature alpha. 0.01 in HIL-SERL; 1.0 in SB3/RLPD. A large one pulls
+    the squashed mean toward 0 (maximal tanh entropy), which opens a demonstrated grasp."""
+    target_entropy: float | None = None
+    """Entropy target; None = -|A|/2 (HIL-SERL, LeRobot). SAC/SB3/CleanRL use -|A|."""
+    backup_entropy: bool = False
+    """Subtract alpha * log pi in the TD target. On in SAC/SB3; off in HIL-SERL (rewards are 0/1
+    and the entropy bonus would dominate them)."""
+    batch_size: int = 256
+    """Batch size (online + offline rows). SAC paper, SB3, CleanRL, HIL-SERL, RLPD."""
+    utd_ratio: int = 1
+    """Critic updates per env step (update-to-data ratio); the actor and the temperature are
+    updated once per env step, as in RLPD."""
+    offline_ratio: float = 0.5
+    """Fraction of each batch drawn from the demo/intervention buffer. RLPD, HIL-SERL: 0.5."""
+    bc_alpha: float = 2.5
+    """TD3+BC (Fujimoto & Gu 2021, alpha = 2.5): the actor loss is
+    ``temperature * log pi - alpha / mean|Q| * Q + MSE(pi(s), a)``, the MSE on the offline rows,
+    so the pull toward demos and interventions does not depend on the scale of Q. 0 disables
+    the BC term (plain SAC with RLPD mixing)."""
+    bc_proposal: bool = False
+    """IBRL (Hu et al. 2023): after pre-training, a frozen copy of the behaviour-cloned actor
+    proposes an action beside the actor's; acting and the TD target take whichever the critics
+    value more. The policy can then never fall below the BC policy where the critics are right."""
+    max_grad_norm: float | None = None
+    """Clip gradients to this norm. None: no clipping (SAC, SB3, RLPD)."""
+    fused_adam: bool = True
+    """Use torch's fused Adam kernel (same maths, fewer kernel launches)."""
+    precision: str = "fp32"
+    """``fp32`` or ``bf16`` (autocast of the loss computations; weights and optimizer state stay
+    fp32). Acting always runs in fp32: bf16 is 5-8x slower at batch 1 on this CPU."""
+
+    def resolved_target_entropy(self, action_dim: int) -> float:
+        return -action_dim / 2 if self.target_entropy is None else self.target_entropy
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SACConfig:
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+# -- loss terms -------------------------------------------------------------------------------
+
+
+def td_target(sac: SAC, batch: Batch) -> Tensor:
+    """r + gamma * (1 - done) * min_subset Q_target(s', a'), a' ~ pi(s')."""
+    with torch.no_grad():
+        next_a, next_logp, _ = sac.actor.sample(batch.next_obs)
+        cfg = sac.cfg
+        n = len(next_a)
+        if sac.reference is not None:  # IBRL: score the BC proposal in the same forward pass
+            obs2 = torch.cat([batch.next_obs, batch.next_obs])
+            q_all = sac.critic_target(obs2, torch.cat([next_a, sac.reference(batch.next_obs)]))
+        else:
+            q_all = sac.critic_target(batch.next_obs, next_a)
+        if cfg.critic_subset is not None and cfg.critic_subset < cfg.num_critics:
+            q_all = q_all[torch.randperm(cfg.num_critics)[: cfg.critic_subset]]
+        q_all = q_all.min(dim=0).values
+        q_next = q_all[:n]
+        if cfg.backup_entropy:
+            q_next = q_next - sac.temperature * next_logp
+        if sac.reference is not None:
+            q_next = torch.maximum(q_next, q_all[n:])
+        return batch.reward + cfg.gamma * (1.0 - batch.done) * q_next
+
+
+def critic_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
+    """Sum over members of the mean squared TD error. Returns (loss, Q of the batch)."""
+    target = td_target(sac, batch)
+    q = sac.critic(batch.obs, batch.action)
+    return ((q - target) ** 2).mean(dim=1).sum(), q
+
+
+def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """alpha * log pi(a|s) - mean_E Q(s, a) [+ BC term on the offline rows].
+
+    The critics are evaluated with detached weights: gradients flow to the action only.
+    With ``bc_only`` (offline pre-training) the loss is behaviour cloning alone: the MSE of the
+    mean plus the likelihood of the demonstrated actions (which also fits the policy's std).
+    Returns (loss, log_prob, bc_mse).
+    """
+    action, logp, det = sac.actor.sample(batch.obs)
+    if bc_only:
+        k = batch.num_offline
+        bc = bc_mse(det[:k], batch.action[:k])
+        return bc + 0.01 * bc_nll(sac.actor, batch.obs[:k], batch.action[:k]), logp, bc
+    params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
+    q = sac.critic(batch.obs, action, params).mean(dim=0)
+    entropy_term = (sac.temperature.detach() * logp).mean()
+    k = batch.num_offline
+    if sac.cfg.bc_alpha > 0 and k > 0:
+        bc = bc_mse(det[:k], batch.action[:k])
+        lam = sac.cfg.bc_alpha / (q.abs().mean().detach() + 1e-6)
+        return entropy_term - lam * q.mean() + bc, logp, bc
+    return entropy_term - q.mean(), logp, torch.zeros(())
+
+
+def temperature_loss(sac: SAC, logp: Tensor) -> Tensor:
+    """-log_alpha * (log pi + target entropy), the SAC paper's automatic temperature."""
+    return -(sac.log_alpha * (logp.detach() + sac.target_entropy)).mean()
+
+
+# -- the algorithm ----------------------------------------------------------------------------
+
+
+def _grad_norm(params) -> Tensor:
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+
+
+@dataclass
+class UpdateStats:
+    """Named metrics of one :meth:`SAC.update` (floats, ready to log)."""
+
+    critic_loss: float
+    actor_loss: float
+    temperature: float
+    temperature_loss: float
+    entropy: float
+    q_mean: float
+    bc_mse: float
+    critic_grad_norm: float
+    actor_grad_norm: float
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.update(d.pop("extra"))
+        return d
+
+
+class SAC:
+    """SAC learner state: actor, critic ensemble, target critics, temperature, optimizers.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size.
+        cfg: hyper-parameters.
+        device: where the networks live.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, cfg: SACConfig | None = None, device="cpu"):
+        self.cfg = cfg = cfg or SACConfig()
+        if cfg.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.device = torch.device(device)
+        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.hidden, cfg.actor_layer_norm).to(
+            device
+        )
+        self.critic = CriticEnsemble(
+            obs_dim, action_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
+        ).to(device)
+        self.critic_target = CriticEnsemble(
+            obs_dim, action_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
+        ).to(device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = torch.tensor(
+            math.log(cfg.init_temperature), device=device, requires_grad=True
+        )
+        self.target_entropy = cfg.resolved_target_entropy(action_dim)
+        fused = cfg.fused_adam
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=fused)
+        self.temperature_opt = torch.optim.Adam(
+            [self.log_alpha], lr=cfg.temperature_lr, fused=fused
+        )
+        self.reference: TanhGaussianActor | None = None  # IBRL's frozen BC proposal
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
+        self._actor_params = list(self.actor.parameters())
+        self.num_updates = 0
+
+    @property
+    def temperature(self) -> Tensor:
+        return self.log_alpha.exp()
+
+    def freeze_reference(self) -> None:
+        """Keep a frozen copy of the current (behaviour-cloned) actor as IBRL's proposal."""
+        self.reference = copy.deepcopy(self.actor).requires_grad_(False)
+
+    def policy(self) -> TanhGaussianActor | ProposalPolicy:
+        """What acts: the actor, or actor + BC proposal arbitrated by the critics (IBRL)."""
+        if self.reference is None:
+            return self.actor
+        return ProposalPolicy(self.actor, self.reference, self.critic)
+
+    def _step(self, opt, loss: Tensor, params) -> Tensor:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm is not None:
+            norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+        else:
+            norm = _grad_norm(params)
+        opt.step()
+        return norm
+
+    def _autocast(self):
+        if self.cfg.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def update_critic(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+        with self._autocast():
+            loss, q = critic_loss(self, batch)
+        norm = self._step(self.critic_opt, loss, self._critic_params)
+        polyak_update(self._critic_params, self._target_params, self.cfg.tau)
+        return loss.detach(), q.detach(), norm
+
+    def update_actor(
+        self, batch: Batch, bc_only: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        with self._autocast():
+            loss, logp, bc = actor_loss(self, batch, bc_only)
+        norm = self._step(self.actor_opt, loss, self._actor_params)
+        t_loss = temperature_loss(self, logp)
+        if bc_only:  # the temperature stays where it was configured until RL starts
+            return loss.detach(), logp.detach(), bc.detach(), norm, t_loss.detach()
+        self.temperature_opt.zero_grad(set_to_none=True)
+        t_loss.backward()
+        self.temperature_opt.step()
+        return loss.detach(), logp.detach(), bc.detach(), norm, t_loss.detach()
+
+    def update(self, batches, update_actor: bool = True, bc_only: bool = False) -> UpdateStats:
+        """``len(batches)`` critic updates (the UTD ratio), then one actor + temperature update
+        on the last batch. ``batches`` is a list of :class:`Batch` or a callable that returns
+        one (so a reused batch tensor can be refilled between critic steps). ``bc_only``
+        trains the actor by behaviour cloning alone (offline pre-training)."""
+        draw = batches if callable(batches) else iter(batches).__next__
+        n = self.cfg.utd_ratio if callable(batches) else len(batches)
+        for _ in range(n):
+            batch = draw()
+            c_loss, q, c_norm = self.update_critic(batch)
+        a_loss = logp = bc = a_norm = t_loss = torch.zeros(())
+        if update_actor:
+            a_loss, logp, bc, a_norm, t_loss = self.update_actor(batch, bc_only)
+        self.num_updates += n
+        return UpdateStats(
+            critic_loss=float(c_loss),
+            actor_loss=float(a_loss),
+            temperature=float(self.log_alpha.detach().exp()),
+            temperature_loss=float(t_loss),
+            entropy=float(-logp.mean()),
+            q_mean=float(q.mean()),
+            bc_mse=float(bc),
+            critic_grad_norm=float(c_norm),
+            actor_grad_norm=float(a_norm),
+        )
+
+    # -- state for checkpoints --------------------------------------------------------------
+    def state_dicts(self) -> dict[str, dict]:
+        ref = {} if self.reference is None else {"reference": self.reference.state_dict()}
+        return {
+            **ref,
+            "actor": self.actor.state_dict(),
+            "critic": {
+                "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+            },
+            "train_state": {
+                "log_alpha": self.log_alpha.detach().clone(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "temperature_opt": self.temperature_opt.state_dict(),
+                "num_updates": self.num_updates,
+                "config": self.cfg.to_dict(),
+                "obs_dim": self.obs_dim,
+                "action_dim": self.action_dim,
+            },
+        }
+
+    def load_state_dicts(self, d: dict[str, dict]) -> None:
+        self.actor.load_state_dict(d["actor"])
+        if "reference" in d:
+            self.reference = copy.deepcopy(self.actor).requires_grad_(False)
+            self.reference.load_state_dict(d["reference"])
+        self.critic.load_state_dict(d["critic"]["critic"])
+        self.critic_target.load_state_dict(d["critic"]["critic_target"])
+        ts = d["train_state"]
+        with torch.no_grad():
+            self.log_alpha.copy_(ts["log_alpha"])
+        self.actor_opt.load_state_dict(ts["actor_opt"])
+        self.critic_opt.load_state_dict(ts["critic_opt"])
+        self.temperature_opt.load_state_dict(ts["temperature_opt"])
+        self.num_updates = ts["num_updates"]
+
+
+@torch.no_grad()
+def polyak_update(params: list[Tensor], target_params: list[Tensor], tau: float) -> None:
+    """target <- (1 - tau) * target + tau * params, in one fused foreach kernel (SB3's
+    ``polyak_update`` without the per-tensor Python loop)."""
+    torch._foreach_lerp_(target_params, params, tau)
+
+
+class ProposalPolicy:
+    """IBRL's acting rule: of the actor's action and the frozen BC policy's, execute the one
+    with the higher mean critic value. Batch-1 numpy in, numpy out, like the actor's ``act``."""
+
+    def __init__(
+        self, actor: TanhGaussianActor, reference: TanhGaussianActor, critic: CriticEnsemble
+    ):
+        self.actor, self.reference, self.critic = actor, reference, critic
+        self.obs_dim, self.action_dim = actor.obs_dim, actor.action_dim
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True):
+        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        a_rl = self.actor(x) if deterministic else self.actor.sample(x)[0]
+        cand = torch.cat([a_rl, self.reference(x)])
+        q = self.critic(x.expand(2, -1), cand).mean(dim=0)
+        return cand[int(q.argmax())].numpy()

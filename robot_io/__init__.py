@@ -1,0 +1,1 @@
+"""hilserve robot_io package."""

@@ -1,0 +1,337 @@
+"""Task registry over robosuite: the one source of truth for observation and action specs.
+
+A :class:`TaskSpec` names every slice of the flat state observation, the action layout and
+bounds, the horizon and control frequency. Datasets, policies and (later) the zenoh link are
+all checked against it. :class:`TaskEnv` wraps a robosuite environment behind that spec with
+seeded, reproducible resets and both dense and sparse rewards.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+RewardMode = Literal["dense", "sparse"]
+
+# Offscreen rendering (cameras) without a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@dataclass(frozen=True)
+class ObsField:
+    """One named slice of the flat state observation.
+
+    Args:
+        name: robosuite observation key (e.g. ``robot0_eef_pos``).
+        size: number of floats.
+        group: ``proprio`` or ``object``.
+    """
+
+    name: str
+    size: int
+    group: Literal["proprio", "object"]
+
+
+PANDA_PROPRIO: tuple[ObsField, ...] = (
+    ObsField("robot0_eef_pos", 3, "proprio"),
+    ObsField("robot0_eef_quat", 4, "proprio"),
+    ObsField("robot0_gripper_qpos", 2, "proprio"),
+    ObsField("robot0_gripper_qvel", 2, "proprio"),
+    ObsField("robot0_joint_pos_cos", 7, "proprio"),
+    ObsField("robot0_joint_pos_sin", 7, "proprio"),
+    ObsField("robot0_joint_vel", 7, "proprio"),
+)
+
+# OSC_POSE deltas (position in metres x 0.05, axis-angle x 0.5 at |a| = 1) and the gripper.
+OSC_ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything a dataset, a policy or a robot driver must agree on for one task.
+
+    Args:
+        name: registry name (``lift``).
+        env_name: robosuite environment class.
+        robot: robosuite robot name.
+        obs_fields: ordered slices of the flat state vector.
+        action_names: one name per action dimension.
+        action_low: lower action bound, same for every dimension.
+        action_high: upper action bound.
+        horizon: steps before an episode is truncated.
+        control_freq: control steps per second (Hz).
+        env_kwargs: extra robosuite constructor arguments.
+        description: task string stored with demonstrations.
+    """
+
+    name: str
+    env_name: str
+    robot: str
+    obs_fields: tuple[ObsField, ...]
+    action_names: tuple[str, ...]
+    horizon: int
+    control_freq: float
+    description: str
+    action_low: float = -1.0
+    action_high: float = 1.0
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(f.size for f in self.obs_fields)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def obs_names(self) -> list[str]:
+        """Per-element names of the flat observation (``robot0_eef_pos.0`` ...)."""
+        return [f"{f.name}.{i}" for f in self.obs_fields for i in range(f.size)]
+
+    def obs_slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for f in self.obs_fields:
+            out[f.name] = slice(start, start + f.size)
+            start += f.size
+        return out
+
+    def split_obs(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Named views of a flat observation (no copy)."""
+        return {k: obs[..., s] for k, s in self.obs_slices().items()}
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        low = np.full(self.action_dim, self.action_low, dtype=np.float32)
+        high = np.full(self.action_dim, self.action_high, dtype=np.float32)
+        return low, high
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "env_name": self.env_name,
+            "robot": self.robot,
+            "obs_dim": self.obs_dim,
+            "obs_fields": [[f.name, f.size, f.group] for f in self.obs_fields],
+            "action_names": list(self.action_names),
+            "action_low": self.action_low,
+            "action_high": self.action_high,
+            "horizon": self.horizon,
+            "control_freq": self.control_freq,
+        }
+
+
+def _obj(*fields: tuple[str, int]) -> tuple[ObsField, ...]:
+    return tuple(ObsField(n, s, "object") for n, s in fields)
+
+
+TASKS: dict[str, TaskSpec] = {
+    "lift": TaskSpec(
+        name="lift",
+        env_name="Lift",
+        robot="Panda",
+        obs_fields=PANDA_PROPRIO
+        + _obj(("cube_pos", 3), ("cube_quat", 4), ("gripper_to_cube_pos", 3)),
+        action_names=OSC_ACTION_NAMES,
+        horizon=100,
+        control_freq=20.0,
+        description="Lift the red cube off the table.",
+    ),
+    "stack": TaskSpec(
+        name="stack",
+        env_name="Stack",
+        robot="Panda",
+        obs_fields=PANDA_PROPRIO
+        + _obj(
+            ("cubeA_pos", 3),
+            ("cubeA_quat", 4),
+            ("cubeB_pos", 3),
+            ("cubeB_quat", 4),
+            ("gripper_to_cubeA", 3),
+            ("gripper_to_cubeB", 3),
+            ("cubeA_to_cubeB", 3),
+        ),
+        action_names=OSC_ACTION_NAMES,
+        horizon=200,
+        control_freq=20.0,
+        description="Stack the red cube on the green cube.",
+    ),
+    "pick_place_can": TaskSpec(
+        name="pick_place_can",
+        env_name="PickPlace",
+        robot="Panda",
+        obs_fields=PANDA_PROPRIO
+        + _obj(
+            ("Can_pos", 3),
+            ("Can_quat", 4),
+            ("Can_to_robot0_eef_pos", 3),
+            ("Can_to_robot0_eef_quat", 4),
+        ),
+        action_names=OSC_ACTION_NAMES,
+        horizon=250,
+        control_freq=20.0,
+        description="Pick the can and place it in its bin.",
+        env_kwargs={"single_object_mode": 2, "object_type": "can"},
+    ),
+}
+
+
+class UnknownTaskError(KeyError):
+    pass
+
+
+def get_task(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise UnknownTaskError(f"unknown task {name!r}; registered: {sorted(TASKS)}") from None
+
+
+def import_robosuite():
+    """Import robosuite without its page of start-up warnings (private macros, optional
+    robot models, whole-body IK) and keep its loggers at ERROR afterwards."""
+    with (
+        warnings.catch_warnings(),
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
+    ):
+        warnings.simplefilter("ignore")
+        import robosuite
+    for name in ("robosuite", "robosuite_logs"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    return robosuite
+
+
+@dataclass
+class StepResult:
+    obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    success: bool
+    dense_reward: float
+
+
+class TaskEnv:
+    """A robosuite environment behind a :class:`TaskSpec`.
+
+    Args:
+        spec: the task.
+        reward: ``sparse`` (1 on success, else 0) or ``dense`` (robosuite's shaped reward,
+            scaled so that success is 1).
+        terminate_on_success: end the episode when the task's success flag is first set, as
+            HIL-SERL does with its reward classifier.
+        hard_reset: rebuild the MuJoCo model at every reset (robosuite's default). Off by
+            default: it costs ~200-270 ms per reset here and changes nothing for state obs.
+        cameras: camera names to render (off by default: ~20x slower on this CPU).
+    """
+
+    def __init__(
+        self,
+        spec: TaskSpec,
+        reward: RewardMode = "sparse",
+        terminate_on_success: bool = True,
+        hard_reset: bool = False,
+        cameras: tuple[str, ...] = (),
+        camera_size: int = 128,
+    ):
+        suite = import_robosuite()
+        self.spec = spec
+        self.reward_mode = reward
+        self.terminate_on_success = terminate_on_success
+        self.cameras = cameras
+        self.env = suite.make(
+            spec.env_name,
+            robots=spec.robot,
+            has_renderer=False,
+            has_offscreen_renderer=bool(cameras),
+            use_camera_obs=bool(cameras),
+            camera_names=list(cameras) or "agentview",
+            camera_heights=camera_size,
+            camera_widths=camera_size,
+            control_freq=int(spec.control_freq),
+            horizon=10 * spec.horizon,
+            ignore_done=True,
+            hard_reset=hard_reset,
+            reward_shaping=True,
+            **spec.env_kwargs,
+        )
+        low, _ = self.env.action_spec
+        if low.shape != (spec.action_dim,):
+            raise ValueError(
+                f"{spec.name}: robosuite action dim {low.shape} != spec {spec.action_dim}"
+            )
+        self._t = 0
+        self._raw: dict[str, Any] = {}
+
+    @property
+    def sim(self):
+        return self.env.sim
+
+    def _flatten(self, raw: dict[str, Any]) -> np.ndarray:
+        parts = []
+        for f in self.spec.obs_fields:
+            v = np.asarray(raw[f.name], dtype=np.float32).reshape(-1)
+            if v.size != f.size:
+                raise ValueError(
+                    f"{self.spec.name}: obs {f.name} has {v.size} values, spec says {f.size}"
+                )
+            parts.append(v)
+        return np.concatenate(parts)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode. The same seed gives the same initial state.
+
+        robosuite draws object placements and joint noise from NumPy's global RNG, so the seed
+        is applied to it for the duration of the reset only.
+        """
+        if seed is None:
+            raw = self.env.reset()
+        else:
+            state = np.random.get_state()
+            np.random.seed(seed)
+            try:
+                raw = self.env.reset()
+            finally:
+                np.random.set_state(state)
+        self._t = 0
+        self._raw = raw
+        return self._flatten(raw)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        action = np.clip(
+            np.asarray(action, dtype=np.float64), self.spec.action_low, self.spec.action_high
+        )
+        raw, dense, _, _ = self.env.step(action)
+        self._t += 1
+        self._raw = raw
+        success = bool(self.env._check_success())
+        reward = float(success) if self.reward_mode == "sparse" else float(dense)
+        terminated = success and self.terminate_on_success
+        truncated = (not terminated) and self._t >= self.spec.horizon
+        return StepResult(self._flatten(raw), reward, terminated, truncated, success, float(dense))
+
+    def render(self, camera: str | None = None) -> np.ndarray | None:
+        """Last rendered image of ``camera`` (HxWx3 uint8), if cameras are on."""
+        if not self.cameras:
+            return None
+        cam = camera or self.cameras[0]
+        return np.ascontiguousarray(self._raw[f"{cam}_image"][::-1])
+
+    @property
+    def t(self) -> int:
+        return self._t
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_env(task: str | TaskSpec, **kwargs: Any) -> TaskEnv:
+    spec = get_task(task) if isinstance(task, str) else task
+    return TaskEnv(spec, **kwargs)

@@ -1,0 +1,1 @@
+"""hilserve service package."""

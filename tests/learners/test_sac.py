@@ -1,0 +1,132 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from learners.buffer import MixedSampler, ReplayBuffer
+from learners.networks import CriticEnsemble, TanhGaussianActor
+from learners.sac import SAC, SACConfig, polyak_update
+
+OBS, ACT = 12, 7
+
+
+def _sampler(seed=0, n=500):
+    rng = np.random.default_rng(seed)
+    online, offline = ReplayBuffer(n, OBS, ACT, seed=seed), ReplayBuffer(n, OBS, ACT, seed=seed + 1)
+    for buf in (online, offline):
+        o = rng.normal(size=(n, OBS)).astype(np.float32)
+        buf.extend(
+            o,
+            rng.uniform(-1, 1, (n, ACT)),
+            rng.random(n) < 0.1,
+            o + 0.01,
+            rng.random(n) < 0.05,
+            np.zeros(n),
+        )
+    return MixedSampler(online, offline, batch_size=64)
+
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SACConfig(),
+        SACConfig(
+            num_critics=5,
+            critic_subset=2,
+            layer_norm=False,
+            bc_alpha=0.0,
+            utd_ratio=3,
+            backup_entropy=True,
+        ),
+    ],
+)
+def test_update_changes_parameters_and_returns_finite_metrics(cfg):
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, cfg)
+    sampler = _sampler()
+    before_actor, before_critic, before_target = (
+        _params(sac.actor),
+        _params(sac.critic),
+        _params(sac.critic_target),
+    )
+    alpha0 = float(sac.log_alpha.detach())
+    stats = sac.update(sampler.sample)
+    d = stats.to_dict()
+    for key in (
+        "critic_loss",
+        "actor_loss",
+        "temperature",
+        "entropy",
+        "q_mean",
+        "critic_grad_norm",
+        "actor_grad_norm",
+    ):
+        assert math.isfinite(d[key]), key
+    assert d["critic_grad_norm"] > 0 and d["actor_grad_norm"] > 0
+    assert sac.num_updates == cfg.utd_ratio
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before_actor, sac.actor.parameters(), strict=True)
+    )
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before_critic, sac.critic.parameters(), strict=True)
+    )
+    assert any(
+        not torch.equal(a, b)
+        for a, b in zip(before_target, sac.critic_target.parameters(), strict=True)
+    )
+    assert float(sac.log_alpha.detach()) != alpha0
+
+
+def test_actor_step_computes_no_critic_weight_gradients():
+    sac = SAC(OBS, ACT)
+    sampler = _sampler()
+    sac.critic_opt.zero_grad(set_to_none=True)
+    sac.update_actor(sampler.sample())
+    assert all(p.grad is None for p in sac.critic.parameters())
+
+
+def test_bc_only_pretraining_moves_actor_toward_demos():
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT)
+    sampler = _sampler()
+    first = sac.update([sampler.sample()], bc_only=True).bc_mse
+    for _ in range(200):
+        last = sac.update([sampler.sample()], bc_only=True).bc_mse
+    assert last < first
+
+
+def test_ensemble_matches_per_member_linear_layers():
+    torch.manual_seed(0)
+    ens = CriticEnsemble(OBS, ACT, (32, 32), num_members=3, layer_norm=False)
+    obs, act = torch.randn(5, OBS), torch.randn(5, ACT)
+    q = ens(obs, act)
+    assert q.shape == (3, 5)
+    x = torch.cat([obs, act], -1)
+    for m in range(3):
+        h = torch.relu(x @ ens.weights[0][m] + ens.biases[0][m])
+        h = torch.relu(h @ ens.weights[1][m] + ens.biases[1][m])
+        torch.testing.assert_close(q[m], (h @ ens.weights[2][m] + ens.biases[2][m]).squeeze(-1))
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(OBS, ACT, (16,))
+    obs = torch.randn(4, OBS)
+    a, logp, det = actor.sample(obs)
+    assert (a.abs() < 1).all() and (det.abs() < 1).all()
+    mean, log_std = actor.dist_params(obs)
+    u = torch.atanh(a.clamp(-1 + 1e-6, 1 - 1e-6))
+    base = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
+    expected = base - torch.log(1 - a**2 + 1e-12).sum(-1)
+    torch.testing.assert_close(logp, expected, atol=2e-2, rtol=1e-3)
+
+
+def test_polyak_update():
+    p, t = [torch.ones(3)], [torch.zeros(3)]
+    polyak_update(p, t, 0.1)
+    torch.testing.assert_close(t[0], torch.full((3,), 0.1))

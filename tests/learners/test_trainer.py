@@ -1,0 +1,95 @@
+import json
+
+import numpy as np
+
+from learners.checkpoint import load_actor
+from learners.sac import SACConfig
+from learners.trainer import TrainConfig, evaluate, read_metrics, steps_to_threshold, train
+from robot_io.tasks import make_env
+
+
+def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift_demos):
+    cfg = TrainConfig(
+        task="lift",
+        demos=[str(lift_demos)],
+        steps=300,
+        eval_every=150,
+        eval_episodes=2,
+        final_eval_episodes=2,
+        pretrain_steps=50,
+        learning_starts=100,
+        checkpoint_every=150,
+        sac=SACConfig(hidden=(64, 64), batch_size=64, utd_ratio=2),
+    )
+    summary = train(cfg, tmp_path, progress=False)
+    rows = read_metrics(tmp_path / "metrics.jsonl")
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert [e["step"] for e in evals] == [0, 150, 300]
+    assert all(0.0 <= e["success_rate"] <= 1.0 and e["episodes"] == 2 for e in evals)
+    train_rows = [r for r in rows if r["kind"] == "train"]
+    assert train_rows and all(np.isfinite(r["critic_loss"]) for r in train_rows)
+    assert any(r["kind"] == "episode" for r in rows)
+    assert (tmp_path / "learning_curve.png").stat().st_size > 1000
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
+        "latest",
+        "step_0000150",
+        "step_0000300",
+    ]
+    assert (
+        json.loads((tmp_path / "summary.json").read_text())["final_eval"] == summary["final_eval"]
+    )
+    actor, meta = load_actor(tmp_path / "policy")
+    assert meta["task"]["name"] == "lift" and actor.obs_dim == 42
+
+
+def test_bc_learns_the_demos(tmp_path, lift_demos):
+    cfg = TrainConfig(
+        task="lift",
+        algo="bc",
+        demos=[str(lift_demos)],
+        steps=400,
+        eval_every=0,
+        final_eval_episodes=2,
+    )
+    cfg.bc.steps = 400
+    train(cfg, tmp_path, progress=False)
+    losses = [
+        r["bc_loss"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["kind"] == "train"
+    ]
+    assert losses[-1] < 0.5
+    assert (tmp_path / "policy" / "actor.safetensors").exists()
+
+
+def test_evaluate_is_deterministic(lift_env):
+    from learners.networks import TanhGaussianActor
+
+    actor = TanhGaussianActor(42, 7, (32,))
+    a, b = evaluate(actor, lift_env, 2), evaluate(actor, lift_env, 2)
+    assert a == b and a.episodes == 2
+
+
+def test_steps_to_threshold():
+    evals = [
+        {"step": 0, "success_rate": 0.1},
+        {"step": 10, "success_rate": 0.95},
+        {"step": 20, "success_rate": 0.5},
+    ]
+    assert steps_to_threshold(evals, 0.9) == 10
+    assert steps_to_threshold(evals, 0.99) is None
+
+
+def test_scripted_policy_cycle_time_is_reported():
+    env = make_env("lift")
+    from demos.experts import make_expert
+
+    class ExpertActor:
+        def __init__(self):
+            self.expert = make_expert(env)
+
+        def act(self, obs):
+            if env.t == 0:
+                self.expert.reset()
+            return self.expert.act(obs)
+
+    res = evaluate(ExpertActor(), env, 2)
+    assert res.success_rate == 1.0 and 0.5 < res.cycle_time_s < 5.0

@@ -1,0 +1,92 @@
+"""The real ``hilserve`` entry point, run as a subprocess like a user would."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+HILSERVE = str(Path(sys.executable).parent / "hilserve")
+
+
+def _run(*args, check=True):
+    p = subprocess.run([HILSERVE, *args], capture_output=True, text=True, timeout=300)
+    if check and p.returncode != 0:
+        raise AssertionError(
+            f"hilserve {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}"
+        )
+    return p
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "demos"
+    p = _run("demos", "record", "--task", "lift", "--episodes", "2", "--out", str(out))
+    assert "wrote 2 episodes" in p.stdout
+    return out
+
+
+def test_record_then_train_end_to_end(recorded, tmp_path):
+    run = tmp_path / "run"
+    p = _run(
+        "train", "--task", "lift", "--demos", str(recorded), "--steps", "200", "--out", str(run),
+        "--eval-every", "0", "--final-eval-episodes", "1", "--config", _write_cfg(tmp_path),
+    )  # fmt: skip
+    assert "success" in p.stdout
+    assert (run / "metrics.jsonl").exists() and (run / "learning_curve.png").exists()
+    p = _run("eval", str(run / "policy"), "--episodes", "1")
+    assert json.loads(p.stdout)["episodes"] == 1
+
+
+def _write_cfg(tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(
+        json.dumps(
+            {
+                "sac": {"hidden": [32, 32], "batch_size": 32},
+                "pretrain_steps": 10,
+                "learning_starts": 50,
+            }
+        )
+    )
+    return str(cfg)
+
+
+def test_recording_over_an_existing_dataset_is_refused(recorded):
+    p = _run(
+        "demos", "record", "--task", "lift", "--episodes", "1", "--out", str(recorded), check=False
+    )
+    assert p.returncode == 2 and "exists" in p.stdout
+
+
+def test_training_on_another_tasks_demos_names_the_feature(recorded, tmp_path):
+    p = _run(
+        "train",
+        "--task",
+        "stack",
+        "--demos",
+        str(recorded),
+        "--steps",
+        "10",
+        "--out",
+        str(tmp_path / "r"),
+        check=False,
+    )
+    assert p.returncode == 2
+    assert "observation.state" in p.stdout and "(42,)" in p.stdout
+
+
+def test_unknown_task_is_refused():
+    p = _run(
+        "demos", "record", "--task", "nope", "--episodes", "1", "--out", "/tmp/never", check=False
+    )
+    assert p.returncode == 2 and "unknown task" in p.stdout
+
+
+def test_tasks_lists_the_registry():
+    out = _run("tasks").stdout
+    for name in ("lift", "stack", "pick_place_can"):
+        assert name in out
+    assert shutil.which(HILSERVE)
