@@ -40,6 +40,19 @@ def per_field_index_select() -> callable:
     return sample
 
 
+def lerobot_mixer_sample() -> callable:
+    """LeRobot's own 50/50 online/offline batch: ``OnlineOfflineMixer.sample`` over two of its
+    ``ReplayBuffer``s, the peer of :class:`MixedSampler`."""
+    from lerobot.rl.data_sources.data_mixer import OnlineOfflineMixer
+
+    from benchmarks.peers import _make_lerobot_buffer
+
+    online = _make_lerobot_buffer(OBS, ACT, 100_000, FILL, seed=0)
+    offline = _make_lerobot_buffer(OBS, ACT, 100_000, FILL, seed=1)
+    mixer = OnlineOfflineMixer(online_buffer=online, offline_buffer=offline, online_ratio=0.5)
+    return lambda: mixer.sample(BATCH)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--rounds", type=int, default=5)
@@ -51,6 +64,7 @@ def main() -> None:
     mixed = MixedSampler(online, offline, BATCH)
     contenders = {
         "lerobot 0.6 ReplayBuffer.sample": lerobot_buffer_sample(OBS, ACT, 100_000, FILL, BATCH),
+        "lerobot 0.6 OnlineOfflineMixer 50/50": lerobot_mixer_sample(),
         "index_select per field": per_field_index_select(),
         "hilserve ReplayBuffer.sample": lambda: online.sample(BATCH),
         "hilserve MixedSampler 50/50": mixed.sample,

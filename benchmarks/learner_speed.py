@@ -42,7 +42,8 @@ def hilserve_update(**cfg) -> callable:
         )
         bufs.append(buf)
     sampler = MixedSampler(bufs[0], bufs[1], BATCH)
-    return lambda: sac.update(sampler.sample)
+    # Like the trainer: metrics (gradient norms, floats) only on logged steps.
+    return lambda: sac.update(sampler.sample, metrics=False)
 
 
 def main() -> None:

@@ -47,19 +47,18 @@ def _run(job: dict) -> dict:
 
     torch.set_num_threads(1)
     algo, use_demos, tkw, skw = job["method"]
-    cfg = TrainConfig(
-        task="lift",
-        algo=algo,
-        demos=[job["demos"]] if use_demos else [],
-        steps=job["bc_steps"] if algo == "bc" else job["steps"],
-        seed=job["seed"],
-        eval_every=job["bc_eval_every"] if algo == "bc" else job["eval_every"],
-        eval_episodes=job["episodes"],
-        final_eval_episodes=job["episodes"],
-        sac=SACConfig(**skw),
-        bc=BCConfig(steps=job["bc_steps"]),
+    kwargs = {
+        "task": "lift",
+        "algo": algo,
+        "demos": [job["demos"]] if use_demos else [],
+        "steps": job["bc_steps"] if algo == "bc" else job["steps"],
+        "seed": job["seed"],
+        "eval_every": job["bc_eval_every"] if algo == "bc" else job["eval_every"],
+        "eval_episodes": job["episodes"],
+        "final_eval_episodes": job["episodes"],
         **tkw,
-    )
+    }
+    cfg = TrainConfig(**kwargs, sac=SACConfig(**skw), bc=BCConfig(steps=job["bc_steps"]))
     t = time.time()
     summary = train(cfg, job["dir"], progress=False)
     summary["name"], summary["seed"], summary["dir"] = job["name"], job["seed"], job["dir"]
@@ -134,7 +133,17 @@ def main() -> None:
     ap.add_argument(
         "--demos", default=None, help="dataset root (default: record 20 into OUT/demos)"
     )
+    ap.add_argument(
+        "--scratch-seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="seeds of 'sac scratch' (default: --seeds)",
+    )
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--summarise-only", action="store_true", help="rebuild the table from finished runs in OUT"
+    )
     args = ap.parse_args()
 
     table = {"main": METHODS, "ablations": ABLATIONS}.get(args.methods)
@@ -160,13 +169,30 @@ def main() -> None:
             "bc_eval_every": max(args.bc_steps // 8, 1),
             "dir": str(out / f"{name.replace(' ', '_')}_s{seed}"),
         }
-        for seed in args.seeds
         for name, m in table.items()
+        for seed in (
+            args.scratch_seeds if name == "sac scratch" and args.scratch_seeds else args.seeds
+        )
     ]
-    # Longest first so the two workers finish together; BC runs are short.
-    jobs.sort(key=lambda j: j["method"][0] == "bc")
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = pool.map(_run, jobs, chunksize=1)
+    # The first method's seeds first (the headline figure), then the short BC runs.
+    first = next(iter(table))
+    jobs.sort(key=lambda j: (j["name"] != first, j["method"][0] != "bc"))
+    if args.summarise_only:
+        results = []
+        for j in jobs:
+            f = Path(j["dir"]) / "summary.json"
+            if f.exists():
+                results.append(
+                    {
+                        **json.loads(f.read_text()),
+                        "name": j["name"],
+                        "seed": j["seed"],
+                        "dir": j["dir"],
+                    }
+                )
+    else:
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            results = pool.map(_run, jobs, chunksize=1)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     md = summarise(results, list(table))
     (out / "results.md").write_text(md + "\n")

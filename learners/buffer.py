@@ -163,6 +163,8 @@ class MixedSampler:
         self.layout = online.layout
         self.device = torch.device(device)
         self._out = torch.empty(batch_size, self.layout.width, device=online.storage.device)
+        self._idx = torch.empty(batch_size, dtype=torch.int64, device=online.storage.device)
+        self._batches: dict[int, Batch] = {}  # views of _out, one per split
 
     def split(self) -> int:
         """How many rows of the next batch come from the offline buffer."""

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from learners.networks import TanhGaussianActor
+from learners.networks import ResidualActor, TanhGaussianActor, build_actor
 
 
 def _fsync_dir(path: Path) -> None:
@@ -92,7 +92,7 @@ def latest_checkpoint(root: str | Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def export_actor(actor: TanhGaussianActor, out: str | Path, meta: dict) -> Path:
+def export_actor(actor: TanhGaussianActor | ResidualActor, out: str | Path, meta: dict) -> Path:
     """Write the actor alone for deployment: ``actor.safetensors`` + ``policy.json``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,12 +103,11 @@ def export_actor(actor: TanhGaussianActor, out: str | Path, meta: dict) -> Path:
     return out
 
 
-def load_actor(path: str | Path) -> tuple[TanhGaussianActor, dict]:
+def load_actor(path: str | Path) -> tuple[TanhGaussianActor | ResidualActor, dict]:
     """Load an exported actor (a directory written by :func:`export_actor`)."""
     path = Path(path)
     meta = json.loads((path / "policy.json").read_text())
-    c = meta["actor"]
-    actor = TanhGaussianActor(c["obs_dim"], c["action_dim"], c["hidden"], c["layer_norm"])
+    actor = build_actor(meta["actor"])
     actor.load_state_dict(load_file(str(path / "actor.safetensors")))
     actor.eval()
     return actor, meta

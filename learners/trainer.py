@@ -57,7 +57,7 @@ class TrainConfig:
     """Offline updates on the demos before any env step: the critics learn TD on the demos
     while the actor is behaviour-cloned (the BC-initialised actor of IBRL, Hu et al. 2023).
     0 disables."""
-    actor_warmup_steps: int = 0
+    actor_warmup_steps: int = 1_500
     """Online env steps during which only the critics learn (the actor keeps its pre-trained
     weights), so Q is calibrated on the policy's own failures before the actor follows it
     (the warm-up of WSRL, Zhou et al. 2024). 0 disables."""
@@ -266,19 +266,22 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     if len(offline) and cfg.pretrain_steps:
         t = time.time()
         for i in range(cfg.pretrain_steps):
-            stats = sac.update([sampler.sample()], bc_only=True)
-            if (i + 1) % 500 == 0:
+            log_now = (i + 1) % 500 == 0
+            stats = sac.update([sampler.sample()], bc_only=True, metrics=log_now)
+            if log_now:
                 log.write("pretrain", 0, update=i + 1, **stats.to_dict())
         timers["pretrain_s"] = time.time() - t
         if cfg.sac.bc_proposal:
             sac.freeze_reference()
+    if cfg.sac.residual_scale > 0:
+        sac.start_residual()
     policy = sac.policy()
     run_eval(0, cfg.eval_episodes)
 
     bar = _Progress(cfg.steps, f"sac {spec.name}", progress)
     episode, ep_seed = 0, cfg.seed * 1_000_003
     obs = env.reset(seed=ep_seed)
-    ep_ret, stats = 0.0, None
+    ep_ret = 0.0
     for step in range(1, cfg.steps + 1):
         t = time.time()
         if step <= cfg.random_steps:
@@ -299,9 +302,12 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
         timers["env_s"] += time.time() - t
         if step >= cfg.learning_starts:
             t = time.time()
-            stats = sac.update(sampler.sample, update_actor=step > cfg.actor_warmup_steps)
+            log_now = step % 250 == 0
+            stats = sac.update(
+                sampler.sample, update_actor=step > cfg.actor_warmup_steps, metrics=log_now
+            )
             timers["update_s"] += time.time() - t
-            if step % 250 == 0:
+            if log_now:
                 log.write("train", step, **stats.to_dict())
         last = step == cfg.steps
         if last or (cfg.eval_every and step % cfg.eval_every == 0):

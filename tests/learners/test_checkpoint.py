@@ -75,3 +75,20 @@ def test_exported_actor_alone_reproduces_actions(tmp_path):
     assert meta["task"]["name"] == "x"
     o = np.ones(OBS, np.float32)
     np.testing.assert_array_equal(actor.act(o), sac.actor.act(o))
+
+
+def test_residual_actor_checkpoint_and_export_round_trip(tmp_path):
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(residual_scale=0.3))
+    sampler = _sampler()
+    sac.update([sampler.sample()], bc_only=True)
+    sac.start_residual()
+    sac.update(sampler.sample)
+    save_checkpoint(tmp_path, "s", sac.state_dicts(), {"step": 1})
+    fresh = SAC(OBS, ACT, SACConfig(residual_scale=0.3))
+    fresh.load_state_dicts(load_checkpoint(tmp_path / "s"))
+    export_actor(sac.actor, tmp_path / "policy", {})
+    exported, _ = load_actor(tmp_path / "policy")
+    o = np.random.default_rng(1).normal(size=OBS).astype(np.float32)
+    np.testing.assert_array_equal(fresh.actor.act(o), sac.actor.act(o))
+    np.testing.assert_array_equal(exported.act(o), sac.actor.act(o))

@@ -130,3 +130,49 @@ def test_polyak_update():
     p, t = [torch.ones(3)], [torch.zeros(3)]
     polyak_update(p, t, 0.1)
     torch.testing.assert_close(t[0], torch.full((3,), 0.1))
+
+
+def test_residual_actor_starts_at_the_base_and_stays_within_scale():
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(residual_scale=0.2))
+    obs = torch.randn(64, OBS)
+    base = sac.actor(obs).detach()
+    sac.start_residual()
+    torch.testing.assert_close(sac.actor(obs), base)
+    sampler = _sampler()
+    for _ in range(30):
+        sac.update(sampler.sample)
+    # Only the residual learns; the base is frozen and the correction is bounded.
+    torch.testing.assert_close(sac.actor.base(obs), base)
+    for a in (sac.actor(obs), sac.actor.sample(obs)[0]):
+        assert ((a - base).abs() <= 0.2 + 1e-6).all()
+    assert not torch.allclose(sac.actor(obs), base)
+
+
+def test_temperature_gradient_matches_autograd():
+    from learners.sac import temperature_loss
+
+    sac = SAC(OBS, ACT)
+    logp = torch.randn(64)
+    loss, grad = temperature_loss(sac, logp)
+    auto = -(sac.log_alpha * (logp + sac.target_entropy)).mean()
+    (expected,) = torch.autograd.grad(auto, sac.log_alpha)
+    torch.testing.assert_close(grad, expected)
+    torch.testing.assert_close(loss, auto.detach())
+
+
+def test_update_without_metrics_still_learns():
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT)
+    before = _params(sac.critic)
+    assert sac.update(_sampler().sample, metrics=False) is None
+    assert any(not torch.equal(a, b) for a, b in zip(before, sac.critic.parameters(), strict=True))
+
+
+def test_actor_warmup_leaves_the_actor_alone():
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT)
+    sampler = _sampler()
+    before = _params(sac.actor)
+    sac.update(sampler.sample, update_actor=False)
+    assert all(torch.equal(a, b) for a, b in zip(before, sac.actor.parameters(), strict=True))
