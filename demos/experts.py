@@ -80,6 +80,16 @@ class ScriptedExpert:
         err = _wrap(_yaw_from_quat(obj_quat) - _yaw_from_quat(eef_quat), period)
         return float(np.clip(3.0 * err, -1.0, 1.0))
 
+    def _release_and_retreat(self, eef: np.ndarray, a: np.ndarray, retreat_z: float) -> np.ndarray:
+        """The last two phases of the place tasks: open for 6 steps, then rise to ``retreat_z``."""
+        a[6] = OPEN
+        if self.phase.name == "release":
+            if self.phase.steps >= 6:
+                self._goto("retreat")
+        else:
+            a[:3] = move_toward(eef, np.array([eef[0], eef[1], retreat_z]))
+        return a
+
     def _pick(
         self,
         o: dict[str, np.ndarray],
@@ -162,13 +172,8 @@ class StackExpert(ScriptedExpert):
             a[:3] = move_toward(eef, target, gain=1.0)
             if a_pos[2] - b_pos[2] < 0.05 or p.steps > 40:
                 self._goto("release")
-        elif p.name == "release":
-            a[6] = OPEN
-            if p.steps >= 6:
-                self._goto("retreat")
         else:
-            a[:3] = move_toward(eef, np.array([eef[0], eef[1], b_pos[2] + 0.15]))
-            a[6] = OPEN
+            return self._release_and_retreat(eef, a, b_pos[2] + 0.15)
         return a
 
 
@@ -211,13 +216,8 @@ class PickPlaceCanExpert(ScriptedExpert):
             )
             if can[2] < self.goal[2] + 0.12 or p.steps > 30:
                 self._goto("release")
-        elif p.name == "release":
-            a[6] = OPEN
-            if p.steps >= 6:
-                self._goto("retreat")
         else:
-            a[:3] = move_toward(eef, np.array([eef[0], eef[1], self.goal[2] + 0.30]))
-            a[6] = OPEN
+            return self._release_and_retreat(eef, a, self.goal[2] + 0.30)
         return a
 
 
