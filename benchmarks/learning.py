@@ -83,6 +83,10 @@ def _stays(
     return all(e["success_rate"] >= threshold - slack for e in evals if e["step"] >= step)
 
 
+def table_algo(name: str) -> str:
+    return {**METHODS, **ABLATIONS}[name][0]
+
+
 def summarise(results: list[dict], names: list[str]) -> str:
     rows = [
         "| method | seeds | env steps to >= 90% (median; per seed) | final success (median) | "
@@ -96,12 +100,14 @@ def summarise(results: list[dict], names: list[str]) -> str:
         evs = [_evals(r["dir"]) for r in rs]
         steps = [r.get("steps_to_90") for r in rs]
         reached = [s for s in steps if s is not None]
-        med = (
-            f"{statistics.median(steps):,.0f}"
-            if len(reached) == len(steps)
-            else (f"{len(reached)}/{len(steps)} reached" if reached else "not reached")
-        )
-        per_seed = ", ".join("-" if s is None else f"{s:,}" for s in steps)
+        offline = table_algo(name) == "bc"
+        if offline:
+            med = "n/a (offline, no env steps)"
+        elif len(reached) == len(steps):
+            med = f"{statistics.median(steps):,.0f}"
+        else:
+            med = f"{len(reached)}/{len(steps)} reached" if reached else "not reached"
+        per_seed = "-" if offline else ", ".join("-" if s is None else f"{s:,}" for s in steps)
         final = statistics.median(r["final_eval"]["success_rate"] for r in rs)
         peak = statistics.median(max(e["success_rate"] for e in ev) for ev in evs)
         stays = [_stays(ev, s) for ev, s in zip(evs, steps, strict=True)]
@@ -198,14 +204,24 @@ def main() -> None:
     (out / "results.md").write_text(md + "\n")
     from learners.plots import plot_curves
 
+    # Offline methods (BC) use no env steps: drawn as their median final success.
     groups = {
-        name: [Path(r["dir"]) / "metrics.jsonl" for r in results if r["name"] == name]
-        for name in table
+        n: [Path(r["dir"]) / "metrics.jsonl" for r in results if r["name"] == n]
+        for n in table
+        if table[n][0] != "bc"
+    }
+    hlines = {
+        f"{n} (offline, median final)": statistics.median(
+            r["final_eval"]["success_rate"] for r in results if r["name"] == n
+        )
+        for n in table
+        if table[n][0] == "bc" and any(r["name"] == n for r in results)
     }
     plot_curves(
         groups,
         out / "curves.png",
         title="lift, 20 scripted demos: deterministic eval success (median, range)",
+        hlines=hlines,
     )
     print(md)
 

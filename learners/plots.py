@@ -36,9 +36,14 @@ def plot_learning_curve(metrics: str | Path, out: str | Path, title: str = "") -
 
 
 def plot_curves(
-    groups: dict[str, list[str | Path]], out: str | Path, title: str = "", xlabel: str = "env steps"
+    groups: dict[str, list[str | Path]],
+    out: str | Path,
+    title: str = "",
+    xlabel: str = "env steps",
+    hlines: dict[str, float] | None = None,
 ) -> Path:
-    """Several methods, each the median (line) and range (band) over seeds."""
+    """Several methods, each the median (line) and range (band) over seeds; ``hlines`` adds
+    labelled horizontal references (e.g. an offline baseline that uses no env steps)."""
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
@@ -56,6 +61,8 @@ def plot_curves(
         med = np.nanmedian(grid, axis=0)
         ax.plot(steps, med, marker="o", ms=3, label=f"{label} (n={len(runs)})")
         ax.fill_between(steps, np.nanmin(grid, axis=0), np.nanmax(grid, axis=0), alpha=0.2)
+    for i, (label, y) in enumerate((hlines or {}).items()):
+        ax.axhline(y, color=f"C{len(groups) + i}", lw=1.2, ls=":", label=label)
     ax.axhline(0.9, color="grey", lw=0.8, ls="--")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel(xlabel)

@@ -82,7 +82,8 @@ class SACConfig:
     bc_proposal: bool = False
     """IBRL (Hu et al. 2023): after pre-training, a frozen copy of the behaviour-cloned actor
     proposes an action beside the actor's; acting and the TD target take whichever the critics
-    value more. The policy can then never fall below the BC policy where the critics are right."""
+    value more. The policy can then never fall below the BC policy where the critics are right.
+    Acting then needs the critics too: ``policy/`` still exports the actor alone."""
     max_grad_norm: float | None = None
     """Clip gradients to this norm. None: no clipping (SAC, SB3, RLPD)."""
     fused_adam: bool = True
