@@ -195,7 +195,9 @@ def get_task(name: str) -> TaskSpec:
 
 def import_robosuite():
     """Import robosuite without its page of start-up warnings (private macros, optional
-    robot models, whole-body IK) and keep its loggers at ERROR afterwards."""
+    robot models, whole-body IK) and keep its loggers at ERROR afterwards. Its logger must not
+    propagate: a root handler installed earlier (lerobot configures one) would print anyway."""
+    logging.getLogger("robosuite_logs").propagate = False
     with (
         warnings.catch_warnings(),
         contextlib.redirect_stdout(io.StringIO()),
