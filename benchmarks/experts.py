@@ -6,31 +6,9 @@
 from __future__ import annotations
 
 import argparse
-import time
 
-from demos.experts import make_expert
-from robot_io.tasks import TASKS, make_env
-
-
-def success_rate(
-    task: str, episodes: int, noise: float, seed0: int = 0
-) -> tuple[float, float, float]:
-    """(success rate, mean episode length, env steps/s) over seeds seed0 .. seed0+episodes-1."""
-    env = make_env(task)
-    expert = make_expert(env, noise=noise, seed=seed0)
-    wins, steps, t0 = 0, 0, time.perf_counter()
-    for k in range(episodes):
-        obs = env.reset(seed=seed0 + k)
-        expert.reset()
-        while True:
-            r = env.step(expert.act(obs))
-            obs = r.obs
-            if r.terminated or r.truncated:
-                break
-        wins += r.success
-        steps += env.t
-    env.close()
-    return wins / episodes, steps / episodes, steps / (time.perf_counter() - t0)
+from demos.experts import expert_success
+from robot_io.tasks import TASKS
 
 
 def main() -> None:
@@ -42,7 +20,7 @@ def main() -> None:
     print("| task | episodes | noise | expert success | mean length (steps) | env steps/s |")
     print("|---|---|---|---|---|---|")
     for task in args.tasks:
-        rate, length, sps = success_rate(task, args.episodes, args.noise)
+        rate, length, sps = expert_success(task, args.episodes, args.noise)
         print(
             f"| {task} | {args.episodes} | {args.noise} | {rate:.0%} | {length:.0f} | {sps:.0f} |",
             flush=True,

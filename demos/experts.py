@@ -233,3 +233,33 @@ def make_expert(env, noise: float = 0.0, seed: int | None = None) -> ScriptedExp
         goal = np.array(raw.target_bin_placements[raw.object_id], dtype=np.float64)
         return PickPlaceCanExpert(env.spec, goal, noise, seed)
     raise KeyError(f"no scripted expert for task {name!r}")
+
+
+def expert_success(
+    task: str, episodes: int, noise: float = 0.0, seed0: int = 0
+) -> tuple[float, float, float]:
+    """Roll the task's expert out on seeds ``seed0 .. seed0 + episodes - 1``.
+
+    Returns (success rate, mean episode length in steps, env steps per second).
+    """
+    import time
+
+    from robot_io.tasks import make_env
+
+    env = make_env(task)
+    expert = make_expert(env, noise=noise, seed=seed0)
+    wins, steps, t0 = 0, 0, time.perf_counter()
+    try:
+        for k in range(episodes):
+            obs = env.reset(seed=seed0 + k)
+            expert.reset()
+            while True:
+                r = env.step(expert.act(obs))
+                obs = r.obs
+                if r.terminated or r.truncated:
+                    break
+            wins += r.success
+            steps += env.t
+    finally:
+        env.close()
+    return wins / episodes, steps / episodes, steps / (time.perf_counter() - t0)

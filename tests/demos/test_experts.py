@@ -1,26 +1,10 @@
 import pytest
 
-from demos.experts import make_expert
-from robot_io.tasks import make_env
+from demos.experts import expert_success, make_expert
 
 
 def _success_rate(task: str, seeds: range, noise: float = 0.0) -> float:
-    env = make_env(task)
-    expert = make_expert(env, noise=noise, seed=0)
-    wins = 0
-    try:
-        for seed in seeds:
-            obs = env.reset(seed=seed)
-            expert.reset()
-            while True:
-                r = env.step(expert.act(obs))
-                obs = r.obs
-                if r.terminated or r.truncated:
-                    break
-            wins += r.success
-    finally:
-        env.close()
-    return wins / len(seeds)
+    return expert_success(task, len(seeds), noise=noise, seed0=seeds.start)[0]
 
 
 def test_lift_expert_succeeds():
