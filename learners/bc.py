@@ -26,7 +26,9 @@ class BCConfig:
     batch_size: int = 256
     """Batch size. HIL-SERL's BC baseline and LeRobot use 256."""
     steps: int = 20_000
-    """Gradient steps. Enough for the loss to flatten on 20 demos of ~40 steps (measured)."""
+    """Gradient steps: the fixed budget of the lift benchmark. Measured there (20 demos), success
+    peaks at 2.5k-5k steps (80-90%) and overfitting brings it to 30-60% by 20k; early stopping
+    on a held-out episode is not implemented yet."""
     weight_decay: float = 0.0
     """Adam weight decay. None in HIL-SERL's BC."""
 

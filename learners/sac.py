@@ -41,7 +41,8 @@ class SACConfig:
     actor_lr: float = 1e-4
     """Actor learning rate. 3e-4 in SAC, SB3, CleanRL, HIL-SERL; measured here, 3e-4 moved the
     behaviour-cloned actor off the demonstrations within a few hundred updates (lift success
-    0.85 -> 0.35 at 1k env steps), 1e-4 after a critic warm-up recovers within ~1k steps."""
+    0.85 -> 0.35 at 1k env steps); 1e-4 with the critic warm-up and bc_alpha 0.5 holds it near
+    its BC level (60-78% after 30k steps, docs/BENCHMARKS.md)."""
     critic_lr: float = 3e-4
     """Critic learning rate. SAC paper, SB3, HIL-SERL (CleanRL uses 1e-3)."""
     temperature_lr: float = 3e-4
