@@ -278,12 +278,12 @@ class SAC:
             return self.actor
         return ProposalPolicy(self.actor, self.reference, self.critic)
 
-    def _step(self, opt, loss: Tensor, params, measure: bool = True) -> Tensor:
+    def _step(self, opt, loss: Tensor, params, metrics: bool = True) -> Tensor:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.max_grad_norm is not None:
             norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
-        elif measure:
+        elif metrics:
             norm = _grad_norm(params)
         else:
             norm = torch.full((), float("nan"))
@@ -295,15 +295,15 @@ class SAC:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def update_critic(self, batch: Batch, measure: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    def update_critic(self, batch: Batch, metrics: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         with self._autocast():
             loss, q = critic_loss(self, batch)
-        norm = self._step(self.critic_opt, loss, self._critic_params, measure)
+        norm = self._step(self.critic_opt, loss, self._critic_params, metrics)
         polyak_update(self._critic_params, self._target_params, self.cfg.tau)
         return loss.detach(), q.detach(), norm
 
     def update_actor(
-        self, batch: Batch, bc_only: bool = False, measure: bool = True
+        self, batch: Batch, bc_only: bool = False, metrics: bool = True
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         with self._autocast():
             loss, logp, bc = actor_loss(self, batch, bc_only)
@@ -312,7 +312,7 @@ class SAC:
             if self._pretrain_opt is None:
                 self._pretrain_opt = torch.optim.Adam(self._actor_params, lr=self.cfg.pretrain_lr)
             opt = self._pretrain_opt
-        norm = self._step(opt, loss, self._actor_params, measure)
+        norm = self._step(opt, loss, self._actor_params, metrics)
         t_loss, t_grad = temperature_loss(self, logp)
         if bc_only:  # the temperature stays where it was configured until RL starts
             return loss.detach(), logp.detach(), bc.detach(), norm, t_loss
