@@ -73,6 +73,13 @@ class TrainConfig:
         d["sac"], d["bc"] = self.sac.to_dict(), self.bc.to_dict()
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        sac = SACConfig.from_dict(d.pop("sac", {}))
+        bc = BCConfig(**{k: tuple(v) if k == "hidden" else v for k, v in d.pop("bc", {}).items()})
+        return cls(**d, sac=sac, bc=bc)
+
 
 class MetricsLog:
     """Append-only JSON-lines metrics file: one object per line with ``kind`` and ``step``."""

@@ -232,6 +232,10 @@ class TaskEnv:
         hard_reset: rebuild the MuJoCo model at every reset (robosuite's default). Off by
             default: it costs ~200-270 ms per reset here and changes nothing for state obs.
         cameras: camera names to render (off by default: ~20x slower on this CPU).
+        model_seed: seed of NumPy's global RNG while robosuite builds the model. robosuite
+            draws model properties at build time (Lift's cube edge, 2.0-2.2 cm), so without
+            it two processes simulate different cubes and a seeded episode differs between
+            them by ~1 mm; with it every process builds the same model.
     """
 
     def __init__(
@@ -242,13 +246,31 @@ class TaskEnv:
         hard_reset: bool = False,
         cameras: tuple[str, ...] = (),
         camera_size: int = 128,
+        model_seed: int | None = 0,
     ):
         suite = import_robosuite()
         self.spec = spec
         self.reward_mode = reward
         self.terminate_on_success = terminate_on_success
         self.cameras = cameras
-        self.env = suite.make(
+        rng_state = np.random.get_state()
+        if model_seed is not None:
+            np.random.seed(model_seed)
+        try:
+            self.env = self._make(suite, spec, cameras, camera_size, hard_reset)
+        finally:
+            np.random.set_state(rng_state)
+        low, _ = self.env.action_spec
+        if low.shape != (spec.action_dim,):
+            raise ValueError(
+                f"{spec.name}: robosuite action dim {low.shape} != spec {spec.action_dim}"
+            )
+        self._t = 0
+        self._raw: dict[str, Any] = {}
+
+    @staticmethod
+    def _make(suite, spec, cameras, camera_size, hard_reset):
+        return suite.make(
             spec.env_name,
             robots=spec.robot,
             has_renderer=False,
@@ -264,13 +286,6 @@ class TaskEnv:
             reward_shaping=True,
             **spec.env_kwargs,
         )
-        low, _ = self.env.action_spec
-        if low.shape != (spec.action_dim,):
-            raise ValueError(
-                f"{spec.name}: robosuite action dim {low.shape} != spec {spec.action_dim}"
-            )
-        self._t = 0
-        self._raw: dict[str, Any] = {}
 
     @property
     def sim(self):

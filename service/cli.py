@@ -21,6 +21,20 @@ app.add_typer(demos_app, name="demos")
 console = Console()
 
 
+def _check_task(task: str) -> None:
+    from robot_io.tasks import UnknownTaskError, get_task
+
+    try:
+        get_task(task)
+    except UnknownTaskError as e:
+        _fail(str(e).strip("'\""))
+
+
+def _check_pacing(pacing: str) -> None:
+    if pacing not in ("lockstep", "realtime"):
+        _fail(f"--pacing must be lockstep or realtime, got {pacing!r}")
+
+
 def _fail(msg: str) -> None:
     console.print(f"[red]error:[/red] {msg}")
     raise typer.Exit(2)
@@ -121,12 +135,8 @@ def train(
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
     from learners.trainer import train as run_train
-    from robot_io.tasks import UnknownTaskError, get_task
 
-    try:
-        get_task(task)
-    except UnknownTaskError as e:
-        _fail(str(e).strip("'\""))
+    _check_task(task)
     if algo not in ("sac", "bc"):
         _fail(f"--algo must be sac or bc, got {algo!r}")
     if algo == "bc" and not demos:
@@ -176,6 +186,162 @@ def evaluate_cmd(
     env = make_env(spec)
     res = evaluate(actor, env, episodes)
     console.print_json(json.dumps(res.to_dict()))
+
+
+CONNECT_HELP = "Zenoh router endpoint (tcp/HOST:PORT)."
+
+
+@app.command()
+def robot(
+    job: Annotated[str, typer.Option(help="Job id (the key namespace hil/<job>).")],
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    task: Annotated[str, typer.Option(help="Registered task name.")] = "lift",
+    index: Annotated[int, typer.Option(min=0, help="Robot index i in robot/<i>/...")] = 0,
+    pacing: Annotated[str, typer.Option(help="lockstep or realtime.")] = "lockstep",
+    reward: Annotated[str, typer.Option(help="sparse or dense.")] = "sparse",
+) -> None:
+    """Serve a simulated robot on the link (observations, commands, reset queries)."""
+    from robot_io.robot import main
+
+    _check_task(task)
+    _check_pacing(pacing)
+    main(task, job, connect, index=index, pacing=pacing, reward=reward)
+
+
+@app.command()
+def actor(
+    job: Annotated[str, typer.Option(help="Job id.")],
+    spec: Annotated[Path, typer.Option(help="job.json written by `hilserve run`.")],
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    index: Annotated[int, typer.Option(min=0, help="Actor (and robot) index.")] = 0,
+) -> None:
+    """Drive robot <index> with the newest policy; ship transitions to the learner."""
+    from robot_io.actor import main
+    from service.runner import JobSpec
+
+    out = main(job, connect, JobSpec.load(spec).actor, index=index)
+    console.print_json(json.dumps(out, default=str))
+
+
+@app.command()
+def learner(
+    job: Annotated[str, typer.Option(help="Job id.")],
+    spec: Annotated[Path, typer.Option(help="job.json written by `hilserve run`.")],
+    out: Annotated[Path, typer.Option(help="Run directory (checkpoints/, policy/).")],
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+) -> None:
+    """Train SAC from transitions on the link; publish weights; checkpoint (resumes)."""
+    from learners.process import main
+    from service.runner import JobSpec
+
+    js = JobSpec.load(spec)
+    main(job, connect, js.train, str(out), publish_every=js.publish_every)
+
+
+@app.command()
+def record(
+    job: Annotated[str, typer.Option(help="Job id.")],
+    out: Annotated[Path, typer.Option(help="Directory for the MCAP files.")],
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    spec: Annotated[Path | None, typer.Option(help="job.json to store as metadata.")] = None,
+    rotate_mb: Annotated[float, typer.Option(help="Start a new file after this size.")] = 512,
+    rotate_s: Annotated[float, typer.Option(help="... or after this long (0: never).")] = 0,
+    flush_every_s: Annotated[float, typer.Option(help="Close the open chunk this often.")] = 2.0,
+) -> None:
+    """Record every message of a job to chunked, zstd-compressed MCAP."""
+    from robot_io.recorder import main
+
+    meta = {}
+    if spec is not None:
+        d = json.loads(spec.read_text())
+        meta = {"job_spec": json.dumps(d), "task": d["train"]["task"]}
+    main(
+        job, connect, str(out), meta, rotate_bytes=int(rotate_mb * 1024 * 1024),
+        rotate_s=rotate_s or None, flush_every_s=flush_every_s,
+    )  # fmt: skip
+
+
+@app.command()
+def run(
+    task: Annotated[str, typer.Option(help="Registered task name.")] = "lift",
+    demos: Annotated[
+        list[Path] | None, typer.Option(help="LeRobot dataset root (repeatable).")
+    ] = None,
+    steps: Annotated[int, typer.Option(min=1, help="Training env steps per actor.")] = 30_000,
+    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/lift-link"),
+    job: Annotated[str | None, typer.Option(help="Job id (default: generated).")] = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    eval_every: Annotated[int, typer.Option(min=0)] = 2_500,
+    eval_episodes: Annotated[int, typer.Option(min=0)] = 20,
+    final_eval_episodes: Annotated[int, typer.Option(min=0)] = 50,
+    reward: Annotated[str, typer.Option(help="sparse or dense.")] = "sparse",
+    pacing: Annotated[str, typer.Option(help="lockstep or realtime.")] = "lockstep",
+    port: Annotated[int | None, typer.Option(help="Router port (default: a free one).")] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}.'),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option(help="Continue the job in --out from its last checkpoint.")
+    ] = False,
+) -> None:
+    """Run a whole job on this machine: router + robot, actor, learner, recorder processes."""
+    from learners.sac import SACConfig
+    from learners.trainer import TrainConfig
+    from robot_io.actor import ActorConfig
+    from robot_io.safety import SafetyConfig
+    from service.runner import JobSpec, new_job_id
+
+    _check_task(task)
+    _check_pacing(pacing)
+    for d in demos or []:
+        if not d.exists():
+            _fail(f"--demos {d}: no such directory")
+    if resume:
+        if not (out / "job.json").exists():
+            _fail(f"--resume: {out} holds no job.json")
+        spec = JobSpec.load(out / "job.json")
+        _run_job(spec, out, port)
+        return
+    if (out / "checkpoints").exists() or (out / "job.json").exists():
+        _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    overrides = json.loads(config.read_text()) if config else {}
+    actor_over = overrides.pop("actor", {})
+    extra = {k: overrides.pop(k) for k in ("publish_every", "flush_every_s") if k in overrides}
+    train_cfg = TrainConfig(
+        task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,
+        eval_every=eval_every, eval_episodes=eval_episodes,
+        final_eval_episodes=final_eval_episodes,
+        sac=SACConfig.from_dict(overrides.pop("sac", {})), **overrides,
+    )  # fmt: skip
+    safety = SafetyConfig(**actor_over.pop("safety", {}))
+    actor_cfg = ActorConfig(
+        task=task, steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes,
+        final_eval_episodes=final_eval_episodes, eval_at_start=eval_episodes > 0,
+        safety=safety, **actor_over,
+    )  # fmt: skip
+    spec = JobSpec(
+        job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing, **extra
+    )
+    _run_job(spec, out, port)
+
+
+def _run_job(spec, out: Path, port: int | None) -> None:
+    from service.runner import JobRunner
+
+    result = JobRunner(spec, out, port=port).run()
+    ev = result.summary.get("final_eval") or {}
+    table = Table("job", "result", "final success", "steps to 90%", "lost", "wall (s)")
+    table.add_row(
+        spec.job, "ok" if result.ok else f"failed: {result.reason}",
+        f"{ev['success_rate']:.0%} of {ev['episodes']}" if ev else "-",
+        str(result.summary.get("steps_to_90") or "-"), str(result.summary.get("lost_transitions")),
+        f"{result.summary['wall_s']:.0f}",
+    )  # fmt: skip
+    console.print(table)
+    console.print(f"run dir: {out}  (metrics.jsonl, logs/*.mcap, checkpoints/, summary.json)")
+    if not result.ok:
+        raise typer.Exit(1)
 
 
 if __name__ == "__main__":

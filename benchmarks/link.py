@@ -1,0 +1,341 @@
+"""Link benchmarks (issue #3), each measured side by side in one run.
+
+- **actor overhead**: env steps/s of the full robot + actor loop over zenoh (robot and actor
+  in their own processes; policy, safety layer, transitions shipped to a consumer, recorder
+  on or off) beside bare ``env.step(policy(obs))`` in one process. Rounds alternate.
+- **weights swap latency**: while the actor runs, weights of the default actor are published
+  every 0.25 s; the actor reports publish -> loaded-in-the-loop latency (p50/p99).
+- **recorder**: MB/s written, and its cost to actor throughput (recorder on vs off).
+- **link capacity**: transitions/s that one sender process pushes through the router into
+  the learner's intake (decode, gap accounting, replay-buffer insert), and how many were lost.
+- **policy inference** at batch 1 beside LeRobot's ``select_action`` for the same network.
+
+    .venv/bin/python -m benchmarks.link [--steps 1500] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.common import machine, print_table, side_by_side
+
+TASK = "lift"
+
+
+def bare_loop(steps: int) -> float:
+    """Steps/s of env.step(safety(policy(obs))) in one process, resets included."""
+    from learners.networks import TanhGaussianActor
+    from robot_io.safety import SafetyLayer
+    from robot_io.tasks import make_env
+
+    env = make_env(TASK)
+    spec = env.spec
+    torch.manual_seed(0)
+    policy = TanhGaussianActor(spec.obs_dim, spec.action_dim, (256, 256), False).eval()
+    safety = SafetyLayer(spec)
+    t0 = time.perf_counter()
+    n, ep = 0, 0
+    obs = env.reset(seed=ep)
+    with torch.inference_mode():
+        while n < steps:
+            r = env.step(safety(obs, policy.act(obs, deterministic=False)))
+            n += 1
+            obs = r.obs
+            if r.terminated or r.truncated:
+                ep += 1
+                obs = env.reset(seed=ep)
+    rate = n / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+class Publisher:
+    """Stands in for the learner: publishes default-size actor weights every ``period_s``
+    (and answers the actor's first query), consumes and counts transitions."""
+
+    def __init__(self, session, keys, spec, period_s: float = 0.25):
+        from learners.networks import TanhGaussianActor
+        from learners.process import actor_bytes
+        from robot_io.link import Inbox
+        from robot_io.messages import TransitionBatch
+
+        torch.manual_seed(0)
+        self.actor = TanhGaussianActor(spec.obs_dim, spec.action_dim, (256, 256), False)
+        self.data = actor_bytes(self.actor)
+        self.session, self.keys, self.period_s = session, keys, period_s
+        self.pub = session.declare_publisher(keys.policy)
+        self.inbox = Inbox(session, keys.transitions, TransitionBatch)
+        self.version = 0
+        self.received = 0
+        self.stop = threading.Event()
+        self.queries: list = []
+        self.qbl = session.declare_queryable(keys.policy, self.queries.append)
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _msg(self) -> bytes:
+        from robot_io.messages import PolicyWeights, encode
+
+        self.version += 1
+        return encode(
+            PolicyWeights(
+                version=self.version,
+                config=self.actor.config(),
+                data=self.data,
+                transitions_seen=self.received,
+            )
+        )
+
+    def _loop(self) -> None:
+        last = 0.0
+        while not self.stop.is_set():
+            while self.queries:
+                q = self.queries.pop()
+                q.reply(q.key_expr, self._msg())
+                q.drop()
+            for b in self.inbox.drain():
+                self.received += b.n
+            if time.monotonic() - last >= self.period_s:
+                self.pub.put(self._msg())
+                last = time.monotonic()
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.qbl.undeclare()
+        self.inbox.close()
+        self.pub.undeclare()
+
+
+def link_loop(steps: int, record: bool, workdir: Path) -> dict:
+    """Robot and actor as `hilserve` processes; returns the actor's own report."""
+    from learners.trainer import TrainConfig
+    from robot_io.actor import ActorConfig
+    from robot_io.link import Keys, LivenessMonitor, free_port, open_router
+    from robot_io.tasks import get_task
+    from service.runner import JobSpec
+
+    job = f"bench{int(time.time() * 1000) % 10**8}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    keys = Keys(job)
+    monitor = LivenessMonitor(router, keys)
+    spec = get_task(TASK)
+    pub = Publisher(router, keys, spec)
+    actor_cfg = ActorConfig(
+        task=TASK, steps=steps, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
+        eval_every=0, final_sync_timeout_s=5,
+    )  # fmt: skip
+    js = JobSpec(job=job, train=TrainConfig(task=TASK), actor=actor_cfg)
+    spec_path = workdir / f"{job}.json"
+    js.save(spec_path)
+    base = [sys.executable, "-m", "service.cli"]
+    common = ["--job", job, "--connect", endpoint]
+    procs = []
+    logdir = workdir / job
+    try:
+        if record:
+            procs.append(
+                subprocess.Popen([*base, "record", *common, "--out", str(logdir)],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            )  # fmt: skip
+            while monitor.state("recorder/0") != "alive":
+                time.sleep(0.05)
+        procs.append(
+            subprocess.Popen([*base, "robot", *common, "--task", TASK],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        )  # fmt: skip
+        while monitor.state("robot/0") != "alive":
+            time.sleep(0.05)
+        out = subprocess.run(
+            [*base, "actor", *common, "--spec", str(spec_path)],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        report = json.loads(out.stdout[out.stdout.index("{") :])
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(30)
+        received = pub.received
+        pub.close()
+        monitor.close()
+        router.close()
+    report["consumer_received"] = received
+    if record:
+        files = sorted(logdir.glob("*.mcap"))
+        report["mcap_bytes"] = sum(f.stat().st_size for f in files)
+        report["mcap_mb_per_s"] = report["mcap_bytes"] / 1e6 / report["train_wall_s"]
+    return report
+
+
+def _sender(endpoint: str, job: str, batches: int, n: int) -> None:
+    import zenoh
+
+    from robot_io.link import Keys, open_session
+    from robot_io.messages import TransitionBatch, encode
+
+    s = open_session(endpoint)
+    pub = s.declare_publisher(
+        Keys(job).transitions, congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((n, 42)).astype(np.float32).tolist()
+    act = rng.uniform(-1, 1, (n, 7)).astype(np.float32).tolist()
+    time.sleep(1.0)
+    for k in range(batches):
+        msg = TransitionBatch(
+            first=k * n, obs=obs, action=act, reward=[0.0] * n, next_obs=obs,
+            terminated=[False] * n, truncated=[False] * n, is_intervention=[False] * n,
+            policy_version=[1] * n, episode=[0] * n, step=list(range(n)),
+        )  # fmt: skip
+        pub.put(encode(msg))
+    time.sleep(1.0)
+    pub.undeclare()
+    s.close()
+
+
+def link_capacity(batches: int = 1500, n: int = 64) -> dict:
+    """Transitions/s from a sender process through the router into the learner's intake."""
+    import tempfile
+
+    from learners.process import Learner
+    from learners.sac import SACConfig
+    from learners.trainer import TrainConfig
+    from robot_io.link import Keys, free_port, open_router, open_session
+
+    job = "capacity"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    session = open_session(endpoint)
+    cfg = TrainConfig(task=TASK, steps=batches * n, sac=SACConfig())
+    with tempfile.TemporaryDirectory() as tmp:
+        learner = Learner(session, Keys(job), cfg, tmp, resume=False)
+        ctx = mp.get_context("spawn")
+        p = ctx.Process(target=_sender, args=(endpoint, job, batches, n))
+        p.start()
+        total = batches * n
+        t_first = None
+        deadline = time.monotonic() + 300
+        while (
+            learner.transitions + learner.counters["lost"] < total and time.monotonic() < deadline
+        ):
+            b = learner.inbox.get(timeout=0.5)
+            if b is None:
+                if not p.is_alive() and learner.inbox.q.empty():
+                    break
+                continue
+            if t_first is None:
+                t_first = time.perf_counter() - 1e-9
+            learner.ingest(b)
+        elapsed = time.perf_counter() - t_first
+        p.join(30)
+        res = {
+            "transitions": learner.transitions,
+            "sent": total,
+            "lost": learner.counters["lost"],
+            "per_s": learner.transitions / elapsed,
+            "batch": n,
+        }
+        learner.close()
+    session.close()
+    router.close()
+    return res
+
+
+def inference(rounds: int, seconds: float) -> dict:
+    from benchmarks.peers import lerobot_select_action
+    from learners.networks import TanhGaussianActor
+
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(60, 7, (256, 256), False).eval()
+    obs = np.random.default_rng(0).standard_normal(60).astype(np.float32)
+
+    def ours():
+        with torch.inference_mode():
+            return actor.act(obs, deterministic=False)
+
+    return side_by_side(
+        {"LeRobot GaussianActorPolicy.select_action": lerobot_select_action(60, 7),
+         "hilserve TanhGaussianActor.act": ours},
+        baseline="LeRobot GaussianActorPolicy.select_action", rounds=rounds, seconds=seconds,
+    )  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
+    ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results: dict = {"machine": machine()}
+    if "inference" not in args.skip:
+        inf = inference(args.rounds, 2.0)
+        print_table(
+            "Policy inference, batch 1, obs 60, [256, 256]",
+            inf,
+            "calls",
+            "LeRobot GaussianActorPolicy.select_action",
+        )
+        for r in inf.values():
+            r["ms"] = 1e3 / r["per_s"]
+        results["inference"] = inf
+    if "capacity" not in args.skip:
+        cap = link_capacity()
+        print(
+            f"\nLink capacity: {cap['per_s']:.0f} transitions/s ({cap['transitions']} of {cap['sent']} received, {cap['lost']} lost, batches of {cap['batch']})"
+        )
+        results["capacity"] = cap
+    if "overhead" not in args.skip:
+        rows = {"bare": [], "link": [], "link+record": []}
+        reports = {"link": [], "link+record": []}
+        for _ in range(args.rounds):
+            rows["bare"].append(bare_loop(args.steps))
+            for name, rec in (("link", False), ("link+record", True)):
+                rep = link_loop(args.steps, rec, args.out)
+                rows[name].append(rep["steps_per_s"])
+                reports[name].append(rep)
+            print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)
+        ov = {}
+        for name, rates in rows.items():
+            ratios = [r / b for r, b in zip(rates, rows["bare"], strict=True)]
+            ov[name] = {
+                "per_s": statistics.median(rates),
+                "min_per_s": min(rates),
+                "max_per_s": max(rates),
+                "ratio": statistics.median(ratios),
+            }
+        print_table("Actor loop, lift, env steps/s", ov, "steps", "bare")
+        rec_cost = [
+            1 - a["steps_per_s"] / b["steps_per_s"]
+            for a, b in zip(reports["link+record"], reports["link"], strict=True)
+        ]
+        lat = [r["swap_latency_ms"] for rs in reports.values() for r in rs if r["swap_latency_ms"]]
+        mb = [r["mcap_mb_per_s"] for r in reports["link+record"]]
+        print(
+            f"\nRecorder: {statistics.median(mb):.2f} MB/s written; throughput cost {statistics.median(rec_cost):+.1%} (median of rounds: {[f'{c:+.1%}' for c in rec_cost]})"
+        )
+        print(
+            f"Weights swap latency (publish -> in use): p50 {statistics.median([x['p50'] for x in lat]):.1f} ms, p99 {max(x['p99'] for x in lat):.1f} ms (worst round), {sum(x['n'] for x in lat)} swaps"
+        )
+        results["overhead"] = {"table": ov, "reports": reports, "recorder_cost": rec_cost}
+    (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,444 @@
+"""The actor process: drives a robot over the link with the newest policy.
+
+Per step: swap in newer weights if any arrived (the newest version wins), act (CPU, batch 1,
+no autograd; stochastic while training, deterministic in evaluation), pass the action through
+the :class:`SafetyLayer`, command the robot, and build the transition from the observation
+the robot returns (with the action the robot says it executed). Transitions go to the learner
+in batches whose ``first`` field numbers them, so the learner can count losses.
+
+The actor owns the episode schedule: training episodes until ``steps`` env steps, a
+deterministic evaluation of ``eval_episodes`` every ``eval_every`` steps (at the next episode
+boundary) on the same fixed seeds as :func:`learners.trainer.evaluate`, and a final one with
+``final_eval_episodes`` once the learner has consumed every transition sent.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import zenoh
+
+from robot_io.link import Inbox, Keys, Presence
+from robot_io.messages import (
+    ActionCommand,
+    DecodeError,
+    Metrics,
+    Observation,
+    PolicyWeights,
+    ResetRequest,
+    TransitionBatch,
+    decode,
+    encode,
+    floats,
+)
+from robot_io.safety import SafetyConfig, SafetyLayer
+from robot_io.tasks import TaskSpec, get_task
+
+EVAL_SEED_BASE = 1_000_000  # = learners.trainer.EVAL_SEED_BASE
+
+
+class RobotUnavailable(RuntimeError):
+    pass
+
+
+@dataclass
+class ActorConfig:
+    task: str = "lift"
+    steps: int = 30_000
+    """Training env steps (evaluation steps are not counted)."""
+    seed: int = 0
+    eval_every: int = 2_500
+    eval_episodes: int = 20
+    final_eval_episodes: int = 50
+    eval_at_start: bool = True
+    batch_size: int = 64
+    """Transitions per batch sent to the learner (also flushed at each episode end)."""
+    random_steps: int = 0
+    """Uniform random actions for the first steps (also used while no policy has arrived)."""
+    wait_for_policy: bool = True
+    """Wait for the learner's first weights (after its demo pre-training) before acting."""
+    policy_timeout_s: float = 600.0
+    step_timeout_s: float = 10.0
+    final_sync_timeout_s: float = 300.0
+    """How long the final evaluation waits for weights that cover every transition sent."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+
+class RobotClient:
+    """The actor's view of one robot: ``reset`` (a query) and ``step`` (command -> obs)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, index: int, counters: Counter):
+        self.session, self.keys, self.index = session, keys, index
+        self.counters = counters
+        self.obs_in = Inbox(session, keys.obs(index), Observation, counters)
+        self.cmd_pub = session.declare_publisher(
+            keys.cmd(index), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._seq = 0
+
+    def reset(self, episode: int, seed: int, timeout: float) -> Observation:
+        self._seq += 1
+        req = ResetRequest(seq=self._seq, robot=self.index, episode=episode, seed=seed)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for reply in self.session.get(
+                self.keys.reset(self.index), payload=encode(req), timeout=min(timeout, 5.0)
+            ):
+                if reply.ok is None:
+                    raise RobotUnavailable(f"reset refused: {reply.err.payload.to_string()}")
+                try:
+                    obs = decode(Observation, reply.ok.payload.to_bytes())
+                except DecodeError:
+                    self.counters["dropped"] += 1
+                    continue
+                if obs.episode == episode and obs.step == 0:
+                    self.obs_in.drain()  # the published copy of this reply, and older ones
+                    return obs
+            self.counters["reset_retries"] += 1
+        raise RobotUnavailable(f"robot {self.index}: no reply to reset within {timeout:.0f} s")
+
+    def step(
+        self, episode: int, step: int, action: np.ndarray, source: str, version: int, timeout: float
+    ) -> Observation:
+        self._seq += 1
+        cmd = ActionCommand(
+            seq=self._seq,
+            robot=self.index,
+            episode=episode,
+            step=step,
+            action=floats(action),
+            source=source,
+            policy_version=version,
+        )
+        self.cmd_pub.put(encode(cmd))
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            obs = self.obs_in.get(timeout=left)
+            if obs is None:
+                break
+            if obs.episode == episode and obs.step == step:
+                return obs
+            self.counters["stale_obs"] += 1
+        raise RobotUnavailable(f"robot {self.index}: no observation for step {step}")
+
+    def close(self) -> None:
+        self.obs_in.close()
+        self.cmd_pub.undeclare()
+
+
+class PolicySlot:
+    """Keeps only the newest :class:`PolicyWeights` that arrived (decoded in the callback)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, counters: Counter):
+        self.counters = counters
+        self._lock = threading.Lock()
+        self._latest: PolicyWeights | None = None
+        self._arrived: float = 0.0
+        self.session, self.key = session, keys.policy
+        self._sub = session.declare_subscriber(keys.policy, self._on_sample)
+
+    def query(self, timeout: float = 1.0) -> None:
+        """Ask the learner for its current weights (for an actor that joined late)."""
+        for reply in self.session.get(self.key, timeout=timeout):
+            if reply.ok is not None:
+                self.offer(reply.ok.payload.to_bytes())
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.offer(sample.payload.to_bytes())
+
+    def offer(self, payload: bytes) -> None:
+        try:
+            msg = decode(PolicyWeights, payload)
+        except DecodeError:
+            self.counters["dropped"] += 1
+            self.counters["dropped.policy_weights"] += 1
+            return
+        with self._lock:
+            if self._latest is None or msg.version > self._latest.version:
+                self._latest, self._arrived = msg, time.time()
+            else:
+                self.counters["policy_superseded"] += 1
+
+    def take(self, newer_than: int) -> PolicyWeights | None:
+        with self._lock:
+            if self._latest is not None and self._latest.version > newer_than:
+                return self._latest
+        return None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def _percentiles(xs: list[float]) -> dict[str, float] | None:
+    if not xs:
+        return None
+    a = np.asarray(xs) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": len(xs)}
+
+
+def load_policy(msg: PolicyWeights):
+    from safetensors.torch import load
+
+    from learners.networks import build_actor
+
+    actor = build_actor(msg.config)
+    actor.load_state_dict(load(msg.data))
+    actor.eval().requires_grad_(False)
+    return actor
+
+
+class Actor:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        cfg: ActorConfig,
+        index: int = 0,
+        robot: int | None = None,
+    ):
+        self.cfg, self.index = cfg, index
+        self.spec: TaskSpec = get_task(cfg.task)
+        self.counters: Counter = Counter()
+        self.robot = RobotClient(session, keys, index if robot is None else robot, self.counters)
+        self.safety = SafetyLayer(self.spec, cfg.safety, self.counters)
+        self.slot = PolicySlot(session, keys, self.counters)
+        self.tr_pub = session.declare_publisher(
+            keys.transitions, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.metrics_pub = session.declare_publisher(
+            keys.metrics("actor"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.presence = Presence(session, keys, "actor", index, counters=self.counters)
+        self.policy = None
+        self.version = 0
+        self.swap_latencies: list[float] = []
+        self.rng = np.random.default_rng(cfg.seed + 7919 * index)
+        self.train_steps = 0
+        self.sent = 0  # transitions numbered 0 .. sent-1 have been published
+        self._batch: list[tuple] = []
+        self._seq = Counter()
+        self.evals: list[dict] = []
+
+    # -- plumbing -----------------------------------------------------------------------
+    def _next_seq(self, what: str) -> int:
+        self._seq[what] += 1
+        return self._seq[what]
+
+    def publish_metrics(self, row: str, step: int, **values) -> None:
+        msg = Metrics(
+            seq=self._next_seq("metrics"),
+            role="actor",
+            index=self.index,
+            row=row,
+            step=step,
+            values=values,
+        )
+        self.metrics_pub.put(encode(msg))
+
+    def maybe_swap(self) -> None:
+        msg = self.slot.take(self.version)
+        if msg is None:
+            return
+        self.policy = load_policy(msg)
+        self.version = msg.version
+        self.counters["policy_swaps"] += 1
+        self.swap_latencies.append(time.time() - msg.stamp)
+
+    def flush(self) -> None:
+        if not self._batch:
+            return
+        cols = list(zip(*self._batch, strict=True))
+        msg = TransitionBatch(
+            seq=self._next_seq("transitions"),
+            actor=self.index,
+            first=self.sent,
+            obs=list(cols[0]),
+            action=list(cols[1]),
+            reward=list(cols[2]),
+            next_obs=list(cols[3]),
+            terminated=list(cols[4]),
+            truncated=list(cols[5]),
+            is_intervention=list(cols[6]),
+            policy_version=list(cols[7]),
+            episode=list(cols[8]),
+            step=list(cols[9]),
+        )
+        self.tr_pub.put(encode(msg))
+        self.sent += len(self._batch)
+        self.counters["transitions_sent"] = self.sent
+        self._batch.clear()
+
+    def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        if self.policy is None or (not deterministic and self.train_steps < self.cfg.random_steps):
+            return self.rng.uniform(-1.0, 1.0, self.spec.action_dim).astype(np.float32)
+        with torch.inference_mode():
+            return self.policy.act(obs, deterministic=deterministic)
+
+    # -- episodes -----------------------------------------------------------------------
+    def episode(self, episode: int, seed: int, train: bool) -> dict:
+        cfg = self.cfg
+        t0 = time.time()
+        o = self.robot.reset(episode, seed, cfg.step_timeout_s)
+        ret, steps, source = 0.0, 0, "policy" if train else "eval"
+        while True:
+            self.presence.beat()
+            if train:
+                self.maybe_swap()
+            obs = np.asarray(o.obs, dtype=np.float32)
+            action = self.safety(obs, self._act(obs, deterministic=not train))
+            nxt = self.robot.step(
+                episode, o.step + 1, action, source, self.version, cfg.step_timeout_s
+            )
+            ret += nxt.reward
+            steps += 1
+            if train:
+                self.train_steps += 1
+                self._batch.append(
+                    (
+                        o.obs,
+                        nxt.action,
+                        nxt.reward,
+                        nxt.obs,
+                        nxt.terminated,
+                        nxt.truncated,
+                        False,
+                        self.version,
+                        episode,
+                        nxt.step,
+                    )
+                )
+                if len(self._batch) >= cfg.batch_size:
+                    self.flush()
+            o = nxt
+            if nxt.terminated or nxt.truncated or (train and self.train_steps >= cfg.steps):
+                break
+        if train:
+            self.flush()
+        hz = self.spec.control_freq
+        return {
+            "episode": episode,
+            "seed": seed,
+            "ret": ret,
+            "length": steps,
+            "success": bool(o.success),
+            "cycle_time_s": steps / hz if o.success else None,
+            "wall_s": time.time() - t0,
+            "interventions": 0,
+            "policy_version": self.version,
+        }
+
+    def evaluate(self, episodes: int) -> dict:
+        self.presence.beat("evaluating")
+        rows = [
+            self.episode(10_000_000 + self._next_seq("eval_ep"), EVAL_SEED_BASE + k, train=False)
+            for k in range(episodes)
+        ]
+        ok = [r for r in rows if r["success"]]
+        res = {
+            "success_rate": len(ok) / episodes,
+            "mean_return": float(np.mean([r["ret"] for r in rows])),
+            "mean_length": float(np.mean([r["length"] for r in rows])),
+            "cycle_time_s": float(np.mean([r["cycle_time_s"] for r in ok])) if ok else None,
+            "episodes": episodes,
+            "policy_version": self.version,
+        }
+        self.evals.append({"step": self.train_steps, **res})
+        self.publish_metrics("eval", self.train_steps, **res)
+        self.presence.beat("running")
+        return res
+
+    def wait_policy(self, stop: threading.Event, min_seen: int = 0, timeout: float = 600.0):
+        """Wait for weights (newer than the current ones, covering ``min_seen`` transitions)."""
+        deadline = time.monotonic() + timeout
+        asked = 0.0
+        while not stop.is_set() and time.monotonic() < deadline:
+            self.presence.beat()
+            if time.monotonic() - asked > 1.0:
+                self.slot.query(timeout=1.0)
+                asked = time.monotonic()
+            msg = self.slot.take(-1)  # the newest that arrived, whatever its version
+            if msg is not None and msg.transitions_seen >= min_seen:
+                self.maybe_swap()
+                return True
+            time.sleep(0.02)
+        return False
+
+    def run(self, stop: threading.Event) -> dict:
+        cfg = self.cfg
+        if cfg.wait_for_policy:
+            self.presence.beat("waiting_policy")
+            if not self.wait_policy(stop, timeout=cfg.policy_timeout_s):
+                raise TimeoutError("no policy weights arrived from the learner")
+            self.maybe_swap()
+        self.presence.beat("running")
+        if cfg.eval_at_start and cfg.eval_episodes:
+            self.evaluate(cfg.eval_episodes)
+        next_eval = cfg.eval_every or None
+        ep_base = cfg.seed * 1_000_003 + self.index * 100_000  # = the trainer's seeds
+        episode = 0
+        t0 = time.time()
+        while self.train_steps < cfg.steps and not stop.is_set():
+            row = self.episode(episode, ep_base + episode, train=True)
+            episode += 1
+            self.publish_metrics(
+                "episode",
+                self.train_steps,
+                **row,
+                steps_per_s=self.train_steps / max(time.time() - t0, 1e-9),
+                **{k: v for k, v in self.counters.items() if k.startswith("safety.")},
+            )
+            if next_eval and self.train_steps >= next_eval and self.train_steps < cfg.steps:
+                self.evaluate(cfg.eval_episodes)
+                while next_eval <= self.train_steps:
+                    next_eval += cfg.eval_every
+        self.flush()
+        train_wall = time.time() - t0
+        if stop.is_set():
+            return {"stopped": True, "train_steps": self.train_steps}
+        self.presence.beat("syncing")
+        synced = self.wait_policy(stop, min_seen=self.sent, timeout=cfg.final_sync_timeout_s)
+        if not synced:
+            self.counters["final_sync_timeout"] += 1
+        final = self.evaluate(cfg.final_eval_episodes) if cfg.final_eval_episodes else None
+        self.presence.beat("done")
+        return {
+            "train_steps": self.train_steps,
+            "episodes": episode,
+            "train_wall_s": train_wall,
+            "steps_per_s": self.train_steps / max(train_wall, 1e-9),
+            "final_eval": final,
+            "synced": synced,
+            "policy_swaps": len(self.swap_latencies),
+            "swap_latency_ms": _percentiles(self.swap_latencies),
+            "counters": dict(self.counters),
+        }
+
+    def close(self, state: str = "stopped") -> None:
+        self.presence.close(state)
+        self.robot.close()
+        self.slot.close()
+        self.tr_pub.undeclare()
+        self.metrics_pub.undeclare()
+
+
+def main(job: str, connect: str, cfg: ActorConfig, index: int = 0) -> dict:
+    from robot_io.link import open_session
+    from robot_io.robot import install_stop_handlers
+
+    torch.set_num_threads(1)
+    stop = install_stop_handlers()
+    session = open_session(connect)
+    actor = Actor(session, Keys(job), cfg, index=index)
+    state = "stopped"
+    try:
+        out = actor.run(stop)
+        state = "done" if not out.get("stopped") else "stopped"
+        return out
+    finally:
+        actor.close(state)
+        session.close()

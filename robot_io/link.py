@@ -1,0 +1,298 @@
+"""The zenoh link: key expressions, sessions, typed inboxes, heartbeats and liveness.
+
+Rules this module enforces (facts measured on eclipse-zenoh 1.10, see docs/architecture.md):
+
+- sessions are opened in the process that uses them (never fork after one is open);
+- zenoh callbacks only decode and enqueue; every zenoh call (put, reply, get) happens in the
+  process's own threads;
+- liveliness tokens survive a hung Python loop, so each process also sends heartbeats from
+  its main loop, and :class:`LivenessMonitor` reports a process whose token is alive but
+  whose heartbeats stopped as ``hung``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import TypeVar
+
+import zenoh
+
+from robot_io.messages import DecodeError, Heartbeat, Message, decode, encode
+
+DEFAULT_PORT = 7447
+M = TypeVar("M", bound=Message)
+
+
+class Keys:
+    """Key expressions of one job (see ../shared/DESIGN.md)."""
+
+    def __init__(self, job: str):
+        if not job or any(c in job for c in "/*$?#"):
+            raise ValueError(f"invalid job name {job!r}: no '/', '*', '$', '?' or '#'")
+        self.job = job
+        self.root = f"hil/{job}"
+
+    def obs(self, i: int = 0) -> str:
+        return f"{self.root}/robot/{i}/obs"
+
+    def cmd(self, i: int = 0) -> str:
+        return f"{self.root}/robot/{i}/cmd"
+
+    def reset(self, i: int = 0) -> str:
+        return f"{self.root}/robot/{i}/reset"
+
+    def teleop(self, i: int = 0) -> str:
+        return f"{self.root}/teleop/{i}"
+
+    @property
+    def transitions(self) -> str:
+        return f"{self.root}/transitions"
+
+    @property
+    def policy(self) -> str:
+        return f"{self.root}/policy"
+
+    def metrics(self, role: str) -> str:
+        return f"{self.root}/metrics/{role}"
+
+    def heartbeat(self, role: str, i: int = 0) -> str:
+        return f"{self.root}/heartbeat/{role}/{i}"
+
+    def alive(self, role: str, i: int = 0) -> str:
+        return f"{self.root}/alive/{role}/{i}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+
+def zenoh_config(
+    mode: str = "client", connect: list[str] | None = None, listen: list[str] | None = None
+) -> zenoh.Config:
+    """A zenoh config with multicast scouting off (jobs on one host must not find each
+    other by accident): ``client`` sessions connect to ``connect``; a ``router`` listens."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return conf
+
+
+def open_session(connect: str | list[str]) -> zenoh.Session:
+    """A client session connected to the router at ``connect`` (``tcp/HOST:PORT``)."""
+    endpoints = [connect] if isinstance(connect, str) else list(connect)
+    return zenoh.open(zenoh_config("client", connect=endpoints))
+
+
+def open_router(listen: str = f"tcp/127.0.0.1:{DEFAULT_PORT}") -> zenoh.Session:
+    """A session in router mode: the job's router when no zenohd runs (the embedded default)."""
+    return zenoh.open(zenoh_config("router", listen=[listen]))
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Inbox[M: Message]:
+    """A subscriber that decodes ``cls`` messages into a queue; malformed ones are dropped
+    and counted in ``counters`` (``dropped``, ``dropped.<reason class>``)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        cls: type[M],
+        counters: Counter | None = None,
+        maxsize: int = 0,
+    ):
+        self.cls = cls
+        self.key = key
+        self.q: queue.Queue[M] = queue.Queue(maxsize)
+        self.counters = counters if counters is not None else Counter()
+        self.last_error: str | None = None
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(self.cls, sample.payload.to_bytes())
+        except DecodeError as e:
+            self.counters["dropped"] += 1
+            self.counters[f"dropped.{self.cls.kind}"] += 1
+            self.last_error = str(e)
+            return
+        try:
+            self.q.put_nowait(msg)
+        except queue.Full:  # only bounded inboxes (latest-wins policy channels) overflow
+            self.counters[f"overflow.{self.cls.kind}"] += 1
+
+    def get(self, timeout: float | None = None) -> M | None:
+        try:
+            return self.q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[M]:
+        out = []
+        while True:
+            try:
+                out.append(self.q.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Presence:
+    """A liveliness token plus heartbeats sent from the caller's loop via :meth:`beat`."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        role: str,
+        index: int = 0,
+        period_s: float = 0.5,
+        counters: Counter | None = None,
+    ):
+        self.role, self.index, self.period_s = role, index, period_s
+        self.counters = counters if counters is not None else Counter()
+        self.state = "starting"
+        self._token = session.liveliness().declare_token(keys.alive(role, index))
+        self._pub = session.declare_publisher(keys.heartbeat(role, index))
+        self._seq = 0
+        self._last = 0.0
+        self.beat(force=True)
+
+    def beat(self, state: str | None = None, force: bool = False) -> None:
+        if state is not None and state != self.state:
+            self.state, force = state, True
+        now = time.monotonic()
+        if not force and now - self._last < self.period_s:
+            return
+        self._last = now
+        self._seq += 1
+        hb = Heartbeat(
+            seq=self._seq,
+            role=self.role,
+            index=self.index,
+            pid=os.getpid(),
+            state=self.state,
+            period_s=self.period_s,
+            counters={k: int(v) for k, v in self.counters.items()},
+        )
+        self._pub.put(encode(hb))
+
+    def close(self, state: str = "stopped") -> None:
+        self.beat(state=state, force=True)
+        self._token.undeclare()
+        self._pub.undeclare()
+
+
+@dataclass
+class PeerStatus:
+    role: str
+    index: int
+    token: bool = False
+    last_beat: float | None = None  # monotonic time of the last heartbeat
+    heartbeat: Heartbeat | None = None
+    ever_seen: bool = False
+    lost_at: float | None = None
+    history: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return f"{self.role}/{self.index}"
+
+
+class LivenessMonitor:
+    """Watches the tokens and heartbeats of a job's processes.
+
+    :meth:`status` reports each peer as ``alive``, ``hung`` (token alive, no heartbeat for
+    ``hang_after_s``), ``dead`` (token gone after it was seen) or ``stopped`` (said so in its
+    last heartbeat before its token went away)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, hang_after_s: float = 3.0):
+        self.keys = keys
+        self.hang_after_s = hang_after_s
+        self.peers: dict[str, PeerStatus] = {}
+        self.counters: Counter = Counter()
+        self._lock = threading.Lock()
+        prefix = keys.alive("", 0).split("/alive/")[0] + "/alive/"
+        self._prefix = prefix
+        self._live = session.liveliness().declare_subscriber(
+            f"{keys.root}/alive/**", self._on_token, history=True
+        )
+        self._beats = Inbox(session, f"{keys.root}/heartbeat/**", Heartbeat, self.counters)
+        self._beats_thread_stop = threading.Event()
+
+    def _peer(self, role: str, index: int) -> PeerStatus:
+        name = f"{role}/{index}"
+        if name not in self.peers:
+            self.peers[name] = PeerStatus(role, index)
+        return self.peers[name]
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        rest = str(sample.key_expr)[len(self._prefix) :]
+        try:
+            role, idx = rest.rsplit("/", 1)
+            index = int(idx)
+        except ValueError:
+            self.counters["dropped.alive"] += 1
+            return
+        with self._lock:
+            p = self._peer(role, index)
+            if sample.kind == zenoh.SampleKind.PUT:
+                p.token, p.ever_seen, p.lost_at = True, True, None
+                p.history.append("token")
+            else:
+                p.token, p.lost_at = False, time.monotonic()
+                p.history.append("token lost")
+
+    def poll(self) -> None:
+        for hb in self._beats.drain():
+            with self._lock:
+                p = self._peer(hb.role, hb.index)
+                p.last_beat, p.heartbeat = time.monotonic(), hb
+
+    def state(self, name: str) -> str:
+        self.poll()
+        with self._lock:
+            p = self.peers.get(name)
+            if p is None or not p.ever_seen:
+                return "unknown"
+            if not p.token:
+                stopped = p.heartbeat is not None and p.heartbeat.state in ("stopped", "done")
+                return "stopped" if stopped else "dead"
+            if p.last_beat is None:
+                return "starting"
+            period = p.heartbeat.period_s if p.heartbeat else 0.5
+            if time.monotonic() - p.last_beat > max(self.hang_after_s, 4 * period):
+                return "hung"
+            return "alive"
+
+    def status(self) -> dict[str, str]:
+        self.poll()
+        return {name: self.state(name) for name in list(self.peers)}
+
+    def heartbeat(self, name: str) -> Heartbeat | None:
+        self.poll()
+        p = self.peers.get(name)
+        return p.heartbeat if p else None
+
+    def close(self) -> None:
+        self._live.undeclare()
+        self._beats.close()

@@ -1,0 +1,236 @@
+"""The robot process: a robosuite task behind the link, as a real arm's driver would be.
+
+- answers reset queries on ``robot/<i>/reset`` (payload :class:`ResetRequest`, reply: the
+  first :class:`Observation`, which is also published on ``robot/<i>/obs`` so the log holds it);
+- executes :class:`ActionCommand` messages from ``robot/<i>/cmd``;
+- publishes an :class:`Observation` (with the executed action, reward, success, flags) after
+  every step.
+
+Pacing: ``lockstep`` steps once per command (command ``step`` must be the next step of the
+current episode; stale ones are dropped and counted) - fast training. ``realtime`` steps at
+the task's control frequency whether or not a command arrived, holding the last one like a
+real arm, and counts missed deadlines (a step that finished after its slot ended).
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from robot_io.link import Keys, Presence
+from robot_io.messages import (
+    ActionCommand,
+    DecodeError,
+    Observation,
+    ResetRequest,
+    decode,
+    encode,
+    floats,
+)
+from robot_io.tasks import TaskEnv, make_env
+
+Pacing = Literal["lockstep", "realtime"]
+
+
+class RobotServer:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        env: TaskEnv,
+        index: int = 0,
+        pacing: Pacing = "lockstep",
+        counters: Counter | None = None,
+    ):
+        if pacing not in ("lockstep", "realtime"):
+            raise ValueError(f"pacing must be lockstep or realtime, not {pacing!r}")
+        self.env, self.index, self.pacing = env, index, pacing
+        self.spec = env.spec
+        self.counters: Counter = counters if counters is not None else Counter()
+        self.events: queue.Queue = queue.Queue()
+        self.period = 1.0 / self.spec.control_freq
+        self._seq = 0
+        self.episode: int | None = None
+        self.seed: int | None = None
+        self.done = True
+        self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
+        self.held_seq = -1
+        self.low, self.high = self.spec.action_bounds()
+        self._pub = session.declare_publisher(
+            keys.obs(index), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        # callbacks only enqueue; decoding, stepping and replying happen in run()
+        self._sub = session.declare_subscriber(
+            keys.cmd(index), lambda s: self.events.put(("cmd", s.payload.to_bytes()))
+        )
+        self._qbl = session.declare_queryable(
+            keys.reset(index), lambda q: self.events.put(("reset", q))
+        )
+        self.presence = Presence(session, keys, "robot", index, counters=self.counters)
+
+    # -- message handling ---------------------------------------------------------------
+    def _publish(self, msg: Observation) -> bytes:
+        self._seq += 1
+        msg.seq = self._seq
+        payload = encode(msg)
+        self._pub.put(payload)
+        self.counters["obs_sent"] += 1
+        return payload
+
+    def _reset(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload
+            req = decode(ResetRequest, payload.to_bytes() if payload is not None else b"")
+        except DecodeError as e:
+            self.counters["dropped"] += 1
+            self.counters["dropped.reset_request"] += 1
+            query.reply_err(str(e).encode())
+            query.drop()
+            return
+        obs = self.env.reset(seed=req.seed)
+        self.episode, self.seed, self.done = req.episode, req.seed, False
+        self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
+        self.held_seq = -1
+        self.counters["resets"] += 1
+        msg = Observation(
+            robot=self.index, episode=req.episode, step=0, obs=floats(obs), seed=req.seed
+        )
+        payload = self._publish(msg)
+        query.reply(query.key_expr, payload)
+        query.drop()
+
+    def _command(self, raw: bytes) -> ActionCommand | None:
+        try:
+            cmd = decode(ActionCommand, raw)
+        except DecodeError:
+            self.counters["dropped"] += 1
+            self.counters["dropped.action_command"] += 1
+            return None
+        a = np.asarray(cmd.action, dtype=np.float32)
+        if a.shape != (self.spec.action_dim,) or not np.isfinite(a).all():
+            self.counters["dropped"] += 1
+            self.counters["dropped.bad_action"] += 1
+            return None
+        if self.done or cmd.episode != self.episode:
+            self.counters["stale_cmd"] += 1
+            return None
+        if self.pacing == "lockstep" and cmd.step != self.env.t + 1:
+            self.counters["stale_cmd"] += 1
+            return None
+        clipped = np.clip(a, self.low, self.high)
+        if not np.array_equal(clipped, a):
+            self.counters["cmd_clipped"] += 1
+        self.held, self.held_seq = clipped, cmd.seq
+        return cmd
+
+    def _step(self) -> None:
+        r = self.env.step(self.held)
+        self.done = bool(r.terminated or r.truncated)
+        self.counters["steps"] += 1
+        self._publish(
+            Observation(
+                robot=self.index,
+                episode=self.episode,
+                step=self.env.t,
+                obs=floats(r.obs),
+                action=floats(self.held),
+                cmd_seq=self.held_seq,
+                reward=float(r.reward),
+                dense_reward=float(r.dense_reward),
+                terminated=bool(r.terminated),
+                truncated=bool(r.truncated),
+                success=bool(r.success),
+                seed=self.seed,
+                missed_deadlines=self.counters["missed_deadlines"],
+            )
+        )
+
+    def _handle(self, kind: str, item) -> bool:
+        """Returns True when a lockstep step should run."""
+        if kind == "reset":
+            self._reset(item)
+            return False
+        return self._command(item) is not None
+
+    # -- loops --------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        self.presence.beat("running")
+        if self.pacing == "lockstep":
+            while not stop.is_set():
+                self.presence.beat()
+                try:
+                    kind, item = self.events.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if self._handle(kind, item):
+                    self._step()
+        else:
+            deadline = time.monotonic()
+            while not stop.is_set():
+                self.presence.beat()
+                now = time.monotonic()
+                if self.done:
+                    deadline = now  # idle between episodes: no slots are owed
+                timeout = max(0.0, deadline - now) if not self.done else 0.1
+                try:
+                    kind, item = self.events.get(timeout=timeout)
+                    self._handle(kind, item)
+                    if kind == "reset":
+                        deadline = time.monotonic() + self.period
+                    continue
+                except queue.Empty:
+                    pass
+                if self.done:
+                    continue
+                self._step()
+                deadline += self.period
+                if time.monotonic() > deadline:
+                    self.counters["missed_deadlines"] += 1
+                    deadline = time.monotonic()
+
+    def close(self) -> None:
+        self.presence.close()
+        self._sub.undeclare()
+        self._qbl.undeclare()
+        self._pub.undeclare()
+
+
+def install_stop_handlers() -> threading.Event:
+    """SIGTERM and SIGINT set the returned event: loops finish their step and exit."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def main(
+    task: str,
+    job: str,
+    connect: str,
+    index: int = 0,
+    pacing: Pacing = "lockstep",
+    reward: str = "sparse",
+) -> None:
+    from robot_io.link import open_session
+
+    stop = install_stop_handlers()
+    env = make_env(task, reward=reward, terminate_on_success=True)
+    session = open_session(connect)
+    server = RobotServer(session, Keys(job), env, index=index, pacing=pacing)
+    try:
+        server.run(stop)
+    finally:
+        server.close()
+        session.close()
+        env.close()

@@ -1,0 +1,80 @@
+"""The actor's safety layer: checks every command before it reaches the robot, whatever
+produced it (policy, human, evaluation), and independently of the learned policy.
+
+- non-finite values are replaced by a zero (hold) action;
+- per-step limits: each action dimension is clipped to ``[-max_action, max_action]``;
+- end-effector workspace box: the position part of the OSC command (``dx, dy, dz``, a delta
+  of ``pos_scale`` metres per unit) is clipped so that the commanded target stays inside the
+  box; outside the box only motion back toward it is allowed.
+
+Every intervention is counted (``safety.*`` counters) and reported as actor metrics.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot_io.tasks import TaskSpec
+
+# Boxes (metres, robosuite world frame) that hold every expert trajectory with margin:
+# measured eef ranges over noisy expert episodes were lift x -0.13..0.03, y -0.03..0.03,
+# z 0.82..1.02 and pick_place_can x -0.07..0.23, y -0.33..0.40, z 0.86..1.02.
+WORKSPACES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "lift": ((-0.3, -0.3, 0.80), (0.3, 0.3, 1.20)),
+    "stack": ((-0.3, -0.3, 0.80), (0.3, 0.3, 1.20)),
+    "pick_place_can": ((-0.3, -0.5, 0.84), (0.4, 0.5, 1.25)),
+}
+
+
+@dataclass
+class SafetyConfig:
+    workspace_low: tuple[float, float, float] | None = None
+    """Lower corner of the end-effector box; None: the task's entry in ``WORKSPACES``."""
+    workspace_high: tuple[float, float, float] | None = None
+    max_action: float = 1.0
+    """Per-step limit on every action dimension (the action space is [-1, 1])."""
+    pos_scale: float = 0.05
+    """Metres per unit of position action (robosuite OSC_POSE ``output_max``)."""
+    enabled: bool = True
+
+
+class SafetyLayer:
+    def __init__(self, spec: TaskSpec, cfg: SafetyConfig | None = None, counters=None):
+        self.cfg = cfg or SafetyConfig()
+        box = WORKSPACES.get(spec.name, ((-np.inf,) * 3, (np.inf,) * 3))
+        self.low = np.asarray(self.cfg.workspace_low or box[0], dtype=np.float64)
+        self.high = np.asarray(self.cfg.workspace_high or box[1], dtype=np.float64)
+        self.eef = spec.obs_slices()["robot0_eef_pos"]
+        self.action_dim = spec.action_dim
+        self.counters: Counter = counters if counters is not None else Counter()
+
+    def __call__(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64).copy()
+        if not self.cfg.enabled:
+            return a.astype(np.float32)
+        clipped = False
+        if a.shape != (self.action_dim,) or not np.isfinite(a).all():
+            self.counters["safety.nonfinite"] += 1
+            a = np.zeros(self.action_dim)
+            clipped = True
+        m = self.cfg.max_action
+        lim = np.clip(a, -m, m)
+        if not np.array_equal(lim, a):
+            self.counters["safety.limit_clips"] += 1
+            clipped = True
+        a = lim
+        p = np.asarray(obs, dtype=np.float64)[self.eef]
+        s = self.cfg.pos_scale
+        lo = np.minimum((self.low - p) / s, 0.0)  # outside the box: only moves back in
+        hi = np.maximum((self.high - p) / s, 0.0)
+        pos = np.clip(a[:3], lo, hi)
+        if not np.array_equal(pos, a[:3]):
+            self.counters["safety.workspace_clips"] += 1
+            clipped = True
+        a[:3] = pos
+        if clipped:
+            self.counters["safety.clipped_steps"] += 1
+        return a.astype(np.float32)

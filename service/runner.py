@@ -1,0 +1,293 @@
+"""One job on one machine: a zenoh router session plus robot, actor(s), learner and recorder
+as separate processes (``hilserve run``; the service's supervisor builds on it).
+
+The runner opens the router in its own process, then spawns each role with ``subprocess``
+(a fresh interpreter: nothing is forked after a zenoh session is open), in the order
+recorder -> learner -> robots -> actors, each waiting for the previous one's liveliness token
+so the recorder sees every message. It watches tokens, heartbeats and exit codes; writes
+every metrics message to ``metrics.jsonl``; shows progress; and when the actors are done
+stops the learner (final checkpoint and exported actor) and the recorder.
+
+A process that dies or hangs is reported within a few seconds (``events`` in
+``summary.json``) and fails the run; restarts belong to the service's supervisor.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
+from robot_io.actor import ActorConfig
+from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, open_router
+from robot_io.messages import Metrics
+from robot_io.safety import SafetyConfig
+
+
+@dataclass
+class JobSpec:
+    """Everything one job's processes need; written to ``RUN_DIR/job.json``."""
+
+    job: str
+    train: TrainConfig
+    actor: ActorConfig
+    pacing: str = "lockstep"
+    num_actors: int = 1
+    publish_every: int = 50
+    flush_every_s: float = 2.0
+
+    def to_dict(self) -> dict:
+        return {
+            "job": self.job,
+            "train": self.train.to_dict(),
+            "actor": asdict(self.actor),
+            "pacing": self.pacing,
+            "num_actors": self.num_actors,
+            "publish_every": self.publish_every,
+            "flush_every_s": self.flush_every_s,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> JobSpec:
+        d = dict(d)
+        a = dict(d.pop("actor"))
+        a["safety"] = SafetyConfig(**a.get("safety", {}))
+        return cls(train=TrainConfig.from_dict(d.pop("train")), actor=ActorConfig(**a), **d)
+
+    @classmethod
+    def load(cls, path: str | Path) -> JobSpec:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+
+
+def new_job_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -> dict:
+    """The argv of every process of a job, by name (``robot/0``, ``actor/0``...)."""
+    base = [sys.executable, "-m", "service.cli"]
+    common = ["--job", spec.job, "--connect", connect]
+    cmds = {
+        "recorder/0": [
+            *base,
+            "record",
+            *common,
+            "--out",
+            str(run_dir / "logs"),
+            "--spec",
+            str(spec_path),
+        ],
+        "learner/0": [*base, "learner", *common, "--spec", str(spec_path), "--out", str(run_dir)],
+    }
+    for i in range(spec.num_actors):
+        cmds[f"robot/{i}"] = [
+            *base, "robot", *common, "--task", spec.train.task, "--index", str(i),
+            "--pacing", spec.pacing, "--reward", spec.train.reward,
+        ]  # fmt: skip
+    for i in range(spec.num_actors):
+        cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
+    return cmds
+
+
+@dataclass
+class RunResult:
+    ok: bool
+    reason: str | None
+    summary: dict = field(default_factory=dict)
+
+
+class JobRunner:
+    def __init__(
+        self,
+        spec: JobSpec,
+        run_dir: str | Path,
+        port: int | None = None,
+        progress: bool = True,
+        hang_after_s: float = 5.0,
+        start_timeout_s: float = 120.0,
+    ):
+        self.spec = spec
+        self.dir = Path(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "logs").mkdir(exist_ok=True)
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.progress = progress
+        self.hang_after_s = hang_after_s
+        self.start_timeout_s = start_timeout_s
+        self.keys = Keys(spec.job)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.events: list[dict] = []
+        self.evals: list[dict] = []
+        self.last_heartbeats: dict[str, dict] = {}
+
+    # -- processes ----------------------------------------------------------------------
+    def event(self, what: str, **info) -> None:
+        row = {"time": time.time(), "event": what, **info}
+        self.events.append(row)
+        self.log.write("event", info.get("step", 0), event=what, **info)
+        if self.progress:
+            print(f"[hilserve run] {what} {json.dumps(info)}", file=sys.stderr, flush=True)
+
+    def _spawn(self, name: str, argv: list[str]) -> None:
+        out = open(self.dir / "logs" / f"{name.replace('/', '-')}.log", "ab")  # noqa: SIM115
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+        self.procs[name] = subprocess.Popen(
+            argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        out.close()
+        self.event("spawned", process=name, pid=self.procs[name].pid)
+
+    def _wait_alive(self, name: str) -> None:
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            if self.monitor.state(name) in ("alive", "starting"):
+                return
+            if self.procs[name].poll() is not None:
+                raise RuntimeError(f"{name} exited with {self.procs[name].returncode} at start")
+            time.sleep(0.05)
+        raise RuntimeError(f"{name} did not come up within {self.start_timeout_s:.0f} s")
+
+    def stop_process(self, name: str, timeout: float = 60.0) -> int | None:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+                self.event("killed", process=name, reason=f"no exit {timeout:.0f} s after SIGTERM")
+        return p.returncode
+
+    def stop_all(self) -> None:
+        order = [n for n in self.procs if n.startswith("actor")]
+        order += [n for n in self.procs if n.startswith("robot")]
+        order += ["learner/0", "recorder/0"]
+        for name in order:
+            if name in self.procs:
+                self.stop_process(name)
+
+    # -- main loop ----------------------------------------------------------------------
+    def run(self) -> RunResult:
+        self.router = open_router(self.endpoint)
+        self.log = MetricsLog(self.dir / "metrics.jsonl")
+        self.monitor = LivenessMonitor(self.router, self.keys, hang_after_s=self.hang_after_s)
+        self.metrics_in = Inbox(self.router, f"{self.keys.root}/metrics/**", Metrics)
+        spec_path = self.dir / "job.json"
+        self.spec.save(spec_path)
+        t0 = time.time()
+        bar = None
+        reason: str | None = None
+        try:
+            cmds = role_commands(spec_path, self.spec, self.endpoint, self.dir)
+            for name, argv in cmds.items():
+                self._spawn(name, argv)
+                self._wait_alive(name)
+            if self.progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=self.spec.actor.steps * self.spec.num_actors, unit="step")
+            reason = self._watch(bar)
+        except KeyboardInterrupt:
+            reason = "interrupted (Ctrl-C)"
+            self.event("interrupted")
+        except RuntimeError as e:
+            reason = str(e)
+            self.event("failed", reason=reason)
+        finally:
+            if bar is not None:
+                bar.close()
+            self.stop_all()
+            time.sleep(0.2)  # the last heartbeats (sent on exit) carry the final counters
+            self._drain_metrics(None)
+            self._note_heartbeats()
+            summary = self._summary(reason, time.time() - t0)
+            self.metrics_in.close()
+            self.monitor.close()
+            self.log.close()
+            self.router.close()
+        return RunResult(reason is None, reason, summary)
+
+    def _drain_metrics(self, bar) -> None:
+        for m in self.metrics_in.drain():
+            self.log.write(m.row, m.step, role=m.role, index=m.index, **m.values)
+            if m.role == "actor" and m.row == "eval":
+                self.evals.append({"step": m.step, **m.values})
+            if bar is not None and m.role == "actor" and m.row == "episode":
+                bar.n = max(bar.n, m.step)
+                last = self.evals[-1]["success_rate"] if self.evals else None
+                bar.set_postfix(
+                    eval_success="-" if last is None else f"{last:.2f}",
+                    version=m.values.get("policy_version"),
+                    refresh=False,
+                )
+                bar.refresh()
+
+    def _note_heartbeats(self) -> None:
+        for name in self.procs:
+            hb = self.monitor.heartbeat(name)
+            if hb is not None:
+                self.last_heartbeats[name] = hb.model_dump(exclude={"v"})
+
+    def _watch(self, bar) -> str | None:
+        actors = [n for n in self.procs if n.startswith("actor")]
+        while True:
+            self._drain_metrics(bar)
+            status = self.monitor.status()
+            self._note_heartbeats()
+            for name, p in self.procs.items():
+                code = p.poll()
+                if code is not None:
+                    if name in actors and code == 0:
+                        continue
+                    self.event("process exited", process=name, code=code)
+                    return f"{name} exited with code {code}"
+                state = status.get(name)
+                if state in ("dead", "hung"):
+                    self.event(f"process {state}", process=name)
+                    return f"{name} is {state}"
+            if all(self.procs[a].poll() == 0 for a in actors):
+                self.event("actors done")
+                return None
+            time.sleep(0.1)
+
+    def _summary(self, reason: str | None, wall: float) -> dict:
+        learner = self.last_heartbeats.get("learner/0", {}).get("counters", {})
+        summary = {
+            "job": self.spec.job,
+            "ok": reason is None,
+            "reason": reason,
+            "wall_s": wall,
+            "final_eval": self.evals[-1] if self.evals else None,
+            "steps_to_90": steps_to_threshold(self.evals, 0.9),
+            "evals": self.evals,
+            "lost_transitions": learner.get("lost"),
+            "exit_codes": {n: p.returncode for n, p in self.procs.items()},
+            "runner_counters": dict(self.monitor.counters + self.metrics_in.counters),
+            "heartbeats": self.last_heartbeats,
+            "mcap": sorted(str(p) for p in (self.dir / "logs").glob("*.mcap")),
+            "events": self.events,
+        }
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        try:
+            from learners.plots import plot_learning_curve
+
+            plot_learning_curve(
+                self.dir / "metrics.jsonl",
+                self.dir / "learning_curve.png",
+                title=f"{self.spec.job}: sac over the link on {self.spec.train.task}",
+            )
+        except Exception as e:  # a plot must not hide the run's result
+            summary["plot_error"] = repr(e)
+        return summary

@@ -1,0 +1,134 @@
+"""The learner process loop over a real zenoh link: intake accounting, weights, resume."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from zenoh import CongestionControl
+
+from learners.process import Learner
+from learners.sac import SACConfig
+from learners.trainer import TrainConfig
+from robot_io.actor import load_policy
+from robot_io.link import Inbox, Keys, free_port, open_router, open_session
+from robot_io.messages import PolicyWeights, TransitionBatch, encode, floats
+
+
+@pytest.fixture()
+def link():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    sessions = []
+
+    def session():
+        s = open_session(endpoint)
+        sessions.append(s)
+        return s
+
+    yield session
+    for s in sessions:
+        s.close()
+    router.close()
+
+
+def cfg(demos):
+    return TrainConfig(
+        task="lift", demos=[str(demos)], steps=2_000, pretrain_steps=30, learning_starts=16,
+        actor_warmup_steps=40, checkpoint_every=0,
+        sac=SACConfig(hidden=(32, 32), batch_size=32),
+    )  # fmt: skip
+
+
+def batch(first: int, n: int, rng) -> TransitionBatch:
+    obs = rng.standard_normal((n, 42)).astype(np.float32)
+    return TransitionBatch(
+        first=first, obs=obs.tolist(), action=rng.uniform(-1, 1, (n, 7)).astype(np.float32).tolist(),
+        reward=[0.0] * n, next_obs=(obs + 0.01).tolist(), terminated=[False] * n,
+        truncated=[False] * n, is_intervention=[i % 4 == 0 for i in range(n)],
+        policy_version=[1] * n, episode=[0] * n, step=list(range(first, first + n)),
+    )  # fmt: skip
+
+
+def wait(cond, timeout=30.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.02)
+    raise AssertionError("timed out")
+
+
+def run_learner(learner):
+    stop = threading.Event()
+    th = threading.Thread(target=learner.run, args=(stop,), daemon=True)
+    th.start()
+    return stop, th
+
+
+def test_intake_counts_gaps_and_duplicates_and_trains_at_the_utd_ratio(link, lift_demos, tmp_path):
+    learner = Learner(link(), Keys("lp"), cfg(lift_demos), tmp_path, publish_every=10)
+    rng = np.random.default_rng(0)
+    n_demo = len(learner.offline)
+    learner.ingest(batch(0, 20, rng))
+    learner.ingest(batch(20, 10, rng))
+    learner.ingest(batch(35, 5, rng))  # 30..34 never arrived
+    learner.ingest(batch(38, 4, rng))  # 38, 39 are repeats: only 40, 41 are new
+    assert learner.counters["lost"] == 5
+    assert learner.counters["duplicates"] == 2
+    assert learner.transitions == len(learner.online) == 37
+    # interventions (every 4th row of each batch) also go offline: 5 + 3 + 2 + 0 (the repeat
+    # batch's only intervention row, its first, was a duplicate)
+    assert len(learner.offline) == n_demo + 10
+    # one update per transition after learning_starts, and no more
+    learner.pretrain()
+    assert learner.due() == 37 - 16 + 1
+    learner.close()
+
+
+def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos, tmp_path):
+    keys = Keys("resume")
+    watcher = link()
+    weights = Inbox(watcher, keys.policy, PolicyWeights)
+    feeder = link()
+    pub = feeder.declare_publisher(keys.transitions, congestion_control=CongestionControl.BLOCK)
+    learner = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
+    stop, th = run_learner(learner)
+    first = weights.get(timeout=60)
+    assert first is not None and first.version == 1 and first.transitions_seen == 0
+    wait(lambda: pub.matching_status.matching)  # the learner's subscription reached the feeder
+    rng = np.random.default_rng(1)
+    for k in range(6):
+        pub.put(encode(batch(10 * k, 10, rng)))
+    wait(lambda: learner.transitions == 60, 60)
+    assert learner.counters["lost"] == 0
+    wait(lambda: learner.updates == 60 - 16 + 1 and learner.due() == 0, 60)
+    time.sleep(0.3)  # idle with unpublished updates -> it publishes
+    stop.set()
+    th.join(30)
+    learner.finish()
+    version = learner.version
+    before = {k: v.clone() for k, v in learner.sac.actor.state_dict().items()}
+    learner.close()
+    msgs = weights.drain()
+    assert msgs[-1].version == version and msgs[-1].transitions_seen == 60
+    assert [m.version for m in msgs] == sorted(m.version for m in msgs)
+
+    again = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
+    assert again.resumed_from is not None
+    assert (again.version, again.updates, again.transitions) == (version, 45, 60)
+    stop, th = run_learner(again)
+    msg = weights.get(timeout=60)
+    stop.set()
+    th.join(30)
+    again.close()
+    assert msg.version == version  # the same weights under the same version
+    actor = load_policy(msg)
+    for k, v in actor.state_dict().items():
+        assert np.array_equal(v.numpy(), before[k].numpy()), k
+    pub.undeclare()
+    weights.close()
+    # the actor ships its transitions as lists of exact floats
+    assert floats(np.float32([0.1]))[0] == float(np.float32(0.1))

@@ -1,0 +1,187 @@
+"""The robot behind a real zenoh link on loopback: resets, lockstep and realtime pacing,
+dropped bad input, liveliness and heartbeats of a real process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from robot_io.actor import RobotClient
+from robot_io.link import Keys, LivenessMonitor, free_port, open_router, open_session
+from robot_io.robot import RobotServer
+from robot_io.tasks import make_env
+
+
+@pytest.fixture()
+def router():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_router(endpoint)
+    yield endpoint, session
+    session.close()
+
+
+@pytest.fixture()
+def robot_server(router):
+    """A RobotServer on its own session and thread; yields a factory taking the pacing."""
+    endpoint, _ = router
+    started = []
+
+    def start(pacing="lockstep", job="t"):
+        session = open_session(endpoint)
+        env = make_env("lift")
+        server = RobotServer(session, Keys(job), env, pacing=pacing)
+        stop = threading.Event()
+        th = threading.Thread(target=server.run, args=(stop,), daemon=True)
+        th.start()
+        started.append((session, env, server, stop, th))
+        return server
+
+    yield start
+    for session, env, server, stop, th in started:
+        stop.set()
+        th.join(5)
+        server.close()
+        session.close()
+        env.close()
+
+
+def client(endpoint, counters, job="t"):
+    session = open_session(endpoint)
+    return session, RobotClient(session, Keys(job), 0, counters)
+
+
+def test_lockstep_reset_and_steps_match_the_simulator(router, robot_server):
+    from collections import Counter
+
+    endpoint, _ = router
+    server = robot_server("lockstep")
+    counters = Counter()
+    session, rc = client(endpoint, counters)
+    try:
+        o = rc.reset(episode=0, seed=123, timeout=20)
+        lift_env = make_env("lift")  # as fresh as the robot's (soft resets keep ~1e-4 m residue)
+        ref = lift_env.reset(seed=123)
+        np.testing.assert_array_equal(o.obs_array(), ref)
+        rng = np.random.default_rng(0)
+        for t in range(1, 6):
+            a = rng.uniform(-1, 1, 7).astype(np.float32)
+            o = rc.step(0, t, a, "policy", 0, timeout=10)
+            r = lift_env.step(a)
+            assert o.step == t and o.cmd_seq > 0
+            np.testing.assert_array_equal(np.asarray(o.action, np.float32), a)
+            np.testing.assert_array_equal(o.obs_array(), r.obs)
+        # a command for a step that is not the next one is stale: dropped and counted
+        pub = session.declare_publisher(Keys("t").cmd(0))
+        from robot_io.messages import ActionCommand, encode
+
+        pub.put(encode(ActionCommand(episode=0, step=99, action=[0.0] * 7)))
+        pub.put(encode(ActionCommand(episode=7, step=6, action=[0.0] * 7)))
+        pub.put(b"{not json")
+        pub.put(encode(ActionCommand(episode=0, step=6, action=[float("nan")] * 7)))  # -> null
+        pub.put(encode(ActionCommand(episode=0, step=6, action=[0.0] * 3)))  # wrong length
+        deadline = time.time() + 5
+        while time.time() < deadline and server.counters["dropped"] < 3:
+            time.sleep(0.05)
+        assert server.counters["stale_cmd"] == 2
+        assert server.counters["dropped.action_command"] == 2
+        assert server.counters["dropped.bad_action"] == 1
+        assert server.counters["steps"] == 5  # none of them moved the arm
+        # and the robot still works
+        o = rc.step(0, 6, np.zeros(7, np.float32), "policy", 0, timeout=10)
+        assert o.step == 6
+        pub.undeclare()
+    finally:
+        rc.close()
+        session.close()
+        lift_env.close()
+
+
+def test_malformed_reset_query_gets_an_error_reply(router, robot_server):
+    endpoint, _ = router
+    server = robot_server("lockstep")
+    session = open_session(endpoint)
+    try:
+        replies = list(session.get(Keys("t").reset(0), payload=b"garbage", timeout=10))
+        assert len(replies) == 1 and replies[0].ok is None
+        assert "reset_request" in replies[0].err.payload.to_string()
+        assert server.counters["dropped.reset_request"] == 1
+    finally:
+        session.close()
+
+
+def test_realtime_pacing_holds_the_last_command_at_the_control_rate(router, robot_server):
+    from collections import Counter
+
+    endpoint, _ = router
+    server = robot_server("realtime")
+    session, rc = client(endpoint, Counter())
+    try:
+        rc.reset(episode=0, seed=1, timeout=20)
+        t0 = time.monotonic()
+        seen = []
+        while time.monotonic() - t0 < 1.0:
+            o = rc.obs_in.get(timeout=0.5)
+            if o is not None:
+                seen.append(o)
+        # 20 Hz without any command: the arm steps anyway, holding the zero action
+        assert 15 <= len(seen) <= 22, len(seen)
+        assert all(o.cmd_seq == -1 and o.action == [0.0] * 7 for o in seen)
+        assert [o.step for o in seen] == list(range(seen[0].step, seen[0].step + len(seen)))
+        up = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        from robot_io.messages import ActionCommand, encode
+
+        rc.cmd_pub.put(encode(ActionCommand(seq=42, episode=0, step=0, action=up)))
+        held = []
+        while len(held) < 5:
+            o = rc.obs_in.get(timeout=1.0)
+            assert o is not None
+            if o.cmd_seq == 42:
+                held.append(o)
+        assert all(o.action == up for o in held)  # the command is held step after step
+        assert server.counters["missed_deadlines"] <= 2
+    finally:
+        rc.close()
+        session.close()
+
+
+def _spawn_robot(endpoint: str, job: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "service.cli", "robot", "--job", job, "--connect", endpoint]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _wait_state(monitor, name, state, timeout):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if monitor.state(name) == state:
+            return time.monotonic() - t0
+        time.sleep(0.05)
+    raise AssertionError(f"{name} not {state} after {timeout} s: {monitor.state(name)}")
+
+
+def test_a_hung_process_is_reported_hung_and_a_killed_one_dead(router):
+    endpoint, session = router
+    monitor = LivenessMonitor(session, Keys("live"), hang_after_s=2.0)
+    proc = _spawn_robot(endpoint, "live")
+    try:
+        _wait_state(monitor, "robot/0", "alive", 120)
+        os.kill(proc.pid, signal.SIGSTOP)  # frozen: its token outlives its main loop
+        took = _wait_state(monitor, "robot/0", "hung", 10)
+        assert took < 4.0
+        assert monitor.peers["robot/0"].token  # the token alone would have said alive
+        os.kill(proc.pid, signal.SIGCONT)
+        _wait_state(monitor, "robot/0", "alive", 10)
+        os.kill(proc.pid, signal.SIGKILL)
+        took = _wait_state(monitor, "robot/0", "dead", 10)
+        assert took < 3.0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        monitor.close()

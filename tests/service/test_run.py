@@ -1,0 +1,147 @@
+"""`hilserve run`'s processes end to end: real robot, actor, learner and recorder processes
+over real zenoh on loopback, with the MCAP log read back by the mcap reader."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import threading
+import time
+from collections import Counter
+
+import pytest
+from mcap.reader import make_reader
+
+from learners.sac import SACConfig
+from learners.trainer import TrainConfig
+from robot_io.actor import ActorConfig
+from robot_io.link import Keys, open_session
+from robot_io.messages import DecodeError, TransitionBatch, decode
+from service.runner import JobRunner, JobSpec
+
+
+def small_spec(job: str, demos, steps: int) -> JobSpec:
+    train = TrainConfig(
+        task="lift", demos=[str(demos)], steps=steps, pretrain_steps=50, learning_starts=32,
+        actor_warmup_steps=64, checkpoint_every=0, sac=SACConfig(hidden=(64, 64), batch_size=64),
+    )  # fmt: skip
+    actor = ActorConfig(
+        task="lift", steps=steps, eval_every=0, eval_episodes=1, final_eval_episodes=2,
+        batch_size=16,
+    )  # fmt: skip
+    return JobSpec(job=job, train=train, actor=actor, publish_every=20, flush_every_s=0.5)
+
+
+def start(runner: JobRunner):
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("result", runner.run()), daemon=True)
+    th.start()
+    return th, out
+
+
+def wait_for(cond, timeout, what):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def actor_sent(runner) -> int:
+    hb = runner.last_heartbeats.get("actor/0") or {}
+    return hb.get("counters", {}).get("transitions_sent", 0)
+
+
+def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos, tmp_path):
+    steps = 240
+    runner = JobRunner(small_spec("e2e", lift_demos, steps), tmp_path / "run", progress=False)
+    th, out = start(runner)
+    wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
+    # garbage on every key of the job while it runs
+    keys = Keys("e2e")
+    s = open_session(runner.endpoint)
+    for key in (keys.obs(0), keys.cmd(0), keys.transitions, keys.policy, keys.teleop(0),
+                keys.metrics("actor"), keys.heartbeat("actor", 0)):  # fmt: skip
+        s.put(key, b'{"v": 1, "garbage": true}')
+        s.put(key, b"\xff\x00 not json")
+    replies = list(s.get(keys.reset(0), payload=b"garbage", timeout=10))
+    assert replies and replies[0].ok is None
+    s.close()
+    th.join(600)
+    result = out["result"]
+    assert result.ok, result.reason
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    hb = {k: Counter(v["counters"]) for k, v in summary["heartbeats"].items()}
+
+    # the run went on, and every receiver dropped and counted what it could not decode
+    assert hb["robot/0"]["dropped.action_command"] >= 2
+    assert hb["robot/0"]["dropped.reset_request"] >= 1
+    assert hb["actor/0"]["dropped.observation"] >= 2
+    assert hb["actor/0"]["dropped.policy_weights"] >= 2
+    assert hb["learner/0"]["dropped.transition_batch"] >= 2
+    assert summary["runner_counters"]["dropped.metrics"] >= 2
+    assert summary["runner_counters"]["dropped.heartbeat"] >= 2
+
+    # nothing lost between actor and learner
+    assert hb["actor/0"]["transitions_sent"] == steps
+    assert hb["learner/0"]["transitions"] == steps
+    assert summary["lost_transitions"] == 0
+    assert hb["learner/0"]["updates"] == steps - 32 + 1
+
+    # the MCAP log: channels with schemas, and the transitions the learner received
+    files = summary["mcap"]
+    assert len(files) == 1
+    topics: Counter = Counter()
+    schemas = {}
+    logged = 0
+    with open(files[0], "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        for schema, channel, message in reader.iter_messages():
+            rel = channel.topic.removeprefix("hil/e2e/")
+            topics[rel] += 1
+            schemas[rel] = (schema.name, schema.encoding) if schema else None
+            if rel == "transitions":
+                with contextlib.suppress(DecodeError):
+                    logged += decode(TransitionBatch, message.data).n
+    assert logged == steps
+    assert meta["hilserve"]["job"] == "e2e"
+    assert json.loads(meta["hilserve"]["job_spec"])["train"]["task"] == "lift"
+    assert schemas["robot/0/obs"] == ("hilserve.Observation", "jsonschema")
+    assert schemas["transitions"] == ("hilserve.TransitionBatch", "jsonschema")
+    assert schemas["policy/version"] == ("hilserve.PolicyVersion", "jsonschema")
+    for t in ("robot/0/cmd", "metrics/actor", "heartbeat/learner/0", "teleop/0", "policy"):
+        assert t in topics, t
+    # every training step, eval step and reset is an observation on the log (+ the garbage)
+    assert topics["robot/0/obs"] == hb["robot/0"]["obs_sent"] + 2
+    assert topics["robot/0/cmd"] >= steps
+    # weights: every version is logged, the bytes only sometimes
+    assert topics["policy/version"] >= hb["learner/0"]["published"] - 1
+    assert topics["policy"] < topics["policy/version"] + 2
+
+    run = tmp_path / "run"
+    assert (run / "checkpoints" / "latest").exists()
+    assert (run / "policy" / "actor.safetensors").exists()
+    assert (run / "learning_curve.png").stat().st_size > 0
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert evals and evals[-1]["episodes"] == 2
+    assert any(r["kind"] == "episode" for r in rows)
+
+
+@pytest.mark.parametrize("victim", ["actor/0"])
+def test_a_killed_process_is_reported_within_seconds(lift_demos, tmp_path, victim):
+    runner = JobRunner(small_spec("kill", lift_demos, 50_000), tmp_path / "run", progress=False)
+    th, out = start(runner)
+    wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
+    os.kill(runner.procs[victim].pid, signal.SIGKILL)
+    killed = time.time()
+    th.join(120)
+    result = out["result"]
+    assert not result.ok and victim in result.reason
+    first = next(e for e in result.summary["events"] if e.get("process") == victim and
+                 e["event"] != "spawned")  # fmt: skip
+    assert first["time"] - killed < 3.0
