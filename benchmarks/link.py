@@ -164,6 +164,9 @@ def link_loop(steps: int, record: bool, workdir: Path) -> dict:
             capture_output=True, text=True, check=True,
         )  # fmt: skip
         report = json.loads(out.stdout[out.stdout.index("{") :])
+        time.sleep(0.6)  # one more robot heartbeat, with its counters
+        hb = monitor.heartbeat("robot/0")
+        report["robot_counters"] = dict(hb.counters) if hb else {}
     finally:
         for p in procs:
             p.terminate()

@@ -68,8 +68,10 @@ def save_checkpoint(root: str | Path, name: str, parts: dict[str, Any], meta: di
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    (root / "latest").unlink(missing_ok=True)
-    (root / "latest").symlink_to(name)
+    tmp_link = root / f".latest.{os.getpid()}"
+    tmp_link.unlink(missing_ok=True)
+    tmp_link.symlink_to(name)
+    os.replace(tmp_link, root / "latest")  # atomic: `latest` always names a whole checkpoint
     return final
 
 

@@ -151,6 +151,8 @@ class Learner:
             data=actor_bytes(self.sac.actor),
             updates=self.updates,
             transitions_seen=self.transitions,
+            caught_up=self.due() <= 0,
+            actor_next={str(k): v for k, v in self.next_index.items()},
         )
         self._payload = encode(msg)
         self.policy_pub.put(self._payload)

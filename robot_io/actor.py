@@ -291,9 +291,11 @@ class Actor:
                 self.maybe_swap()
             obs = np.asarray(o.obs, dtype=np.float32)
             action = self.safety(obs, self._act(obs, deterministic=not train))
+            t = time.perf_counter()
             nxt = self.robot.step(
                 episode, o.step + 1, action, source, self.version, cfg.step_timeout_s
             )
+            self.counters["robot_wait_us"] += int((time.perf_counter() - t) * 1e6)
             ret += nxt.reward
             steps += 1
             if train:
@@ -353,7 +355,8 @@ class Actor:
         return res
 
     def wait_policy(self, stop: threading.Event, min_seen: int = 0, timeout: float = 600.0):
-        """Wait for weights (newer than the current ones, covering ``min_seen`` transitions)."""
+        """Wait for weights; with ``min_seen``, for weights trained on at least ``min_seen``
+        transitions with every update they are due (the learner caught up)."""
         deadline = time.monotonic() + timeout
         asked = 0.0
         while not stop.is_set() and time.monotonic() < deadline:
@@ -362,7 +365,11 @@ class Actor:
                 self.slot.query(timeout=1.0)
                 asked = time.monotonic()
             msg = self.slot.take(-1)  # the newest that arrived, whatever its version
-            if msg is not None and msg.transitions_seen >= min_seen:
+            if (
+                msg is not None
+                and msg.transitions_seen >= min_seen
+                and (msg.caught_up or not min_seen)
+            ):
                 self.maybe_swap()
                 return True
             time.sleep(0.02)
@@ -375,12 +382,17 @@ class Actor:
             if not self.wait_policy(stop, timeout=cfg.policy_timeout_s):
                 raise TimeoutError("no policy weights arrived from the learner")
             self.maybe_swap()
+            # a restarted actor (or a resumed job) continues where the learner's data ends
+            first = self.slot.take(-1)
+            self.sent = self.train_steps = first.actor_next.get(str(self.index), 0)
+            if self.sent:
+                self.counters["resumed_at"] = self.sent
         self.presence.beat("running")
         if cfg.eval_at_start and cfg.eval_episodes:
             self.evaluate(cfg.eval_episodes)
         next_eval = cfg.eval_every or None
         ep_base = cfg.seed * 1_000_003 + self.index * 100_000  # = the trainer's seeds
-        episode = 0
+        episode = self.train_steps  # after a restart: fresh episode numbers and seeds
         t0 = time.time()
         while self.train_steps < cfg.steps and not stop.is_set():
             row = self.episode(episode, ep_base + episode, train=True)

@@ -237,7 +237,6 @@ class LivenessMonitor:
             f"{keys.root}/alive/**", self._on_token, history=True
         )
         self._beats = Inbox(session, f"{keys.root}/heartbeat/**", Heartbeat, self.counters)
-        self._beats_thread_stop = threading.Event()
 
     def _peer(self, role: str, index: int) -> PeerStatus:
         name = f"{role}/{index}"
@@ -261,6 +260,11 @@ class LivenessMonitor:
             else:
                 p.token, p.lost_at = False, time.monotonic()
                 p.history.append("token lost")
+
+    def forget(self, name: str) -> None:
+        """Drop what is known of a peer (before it is restarted under the same name)."""
+        with self._lock:
+            self.peers.pop(name, None)
 
     def poll(self) -> None:
         for hb in self._beats.drain():

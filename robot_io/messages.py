@@ -129,6 +129,11 @@ class PolicyWeights(Message):
     data: bytes
     updates: int = 0
     transitions_seen: int = 0
+    caught_up: bool = False
+    """True when the learner had done every update due for ``transitions_seen``."""
+    actor_next: dict[str, int] = Field(default_factory=dict)
+    """Per actor index, the number of its transitions the learner holds: a restarted actor
+    continues its numbering (and its step budget) from there."""
 
 
 class PolicyVersion(Message):

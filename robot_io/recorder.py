@@ -88,7 +88,9 @@ class McapSink:
         self._open()
 
     def _open(self) -> None:
-        path = self.out_dir / f"{self.prefix}_{len(self.files):04d}.mcap"
+        index = len(self.files)
+        while (path := self.out_dir / f"{self.prefix}_{index:04d}.mcap").exists():
+            index += 1  # a resumed job: never overwrite an earlier log
         self._f = open(path, "wb")  # noqa: SIM115 (closed in _close)
         w = Writer(self._f, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         w.start(profile="", library="hilserve")

@@ -131,7 +131,9 @@ class RobotServer:
         return cmd
 
     def _step(self) -> None:
+        t = time.perf_counter()
         r = self.env.step(self.held)
+        self.counters["env_step_us"] += int((time.perf_counter() - t) * 1e6)
         self.done = bool(r.terminated or r.truncated)
         self.counters["steps"] += 1
         self._publish(

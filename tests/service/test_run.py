@@ -145,3 +145,35 @@ def test_a_killed_process_is_reported_within_seconds(lift_demos, tmp_path, victi
     first = next(e for e in result.summary["events"] if e.get("process") == victim and
                  e["event"] != "spawned")  # fmt: skip
     assert first["time"] - killed < 3.0
+
+
+def policy_versions(path) -> list[int]:
+    with open(path, "rb") as f:
+        return [
+            json.loads(m.data)["version"]
+            for _, ch, m in make_reader(f).iter_messages()
+            if ch.topic.endswith("/policy/version")
+        ]
+
+
+def test_a_resumed_job_continues_its_numbering_and_weights_version(lift_demos, tmp_path):
+    run = tmp_path / "run"
+    first = JobRunner(small_spec("again", lift_demos, 96), run, progress=False).run()
+    assert first.ok, first.reason
+    (log0,) = first.summary["mcap"]
+    v_end = policy_versions(log0)[-1]
+
+    spec = JobSpec.load(run / "job.json")  # the same job, with a larger budget
+    spec.train.steps = spec.actor.steps = 192
+    second = JobRunner(spec, run, progress=False).run()
+    assert second.ok, second.reason
+    hb = {k: Counter(v["counters"]) for k, v in second.summary["heartbeats"].items()}
+    assert hb["learner/0"]["resumes"] == 1
+    assert hb["actor/0"]["resumed_at"] == 96  # the actor continued the learner's numbering
+    assert hb["learner/0"]["transitions"] == 192
+    assert hb["learner/0"]["duplicates"] == 0 and hb["learner/0"]["lost"] == 0
+    assert hb["learner/0"]["updates"] == 192 - 32 + 1
+    logs = second.summary["mcap"]
+    assert len(logs) == 2 and log0 in logs  # the first log was not overwritten
+    (log1,) = [p for p in logs if p != log0]
+    assert policy_versions(log1)[0] == v_end  # the resumed learner re-sent the same version
