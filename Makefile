@@ -7,9 +7,9 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STEPS   ?= 30000
 DEMOS   ?= data/demos/lift
-RUN     ?= runs/lift
+RUN     ?= runs/lift-$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: setup demo test lint format bench clean
+.PHONY: setup demo run train test lint format bench clean
 
 $(UV):
 	python3 -m venv .tools
@@ -21,7 +21,17 @@ $(VENV)/.synced: pyproject.toml uv.lock | $(UV)
 
 setup: $(VENV)/.synced
 
+# The main job: start the service, record + import demos, submit a lift job, watch it.
 demo: setup
+	$(BIN)/hilserve demo --steps $(STEPS) --demos-dir $(DEMOS)
+
+# The same job without the service: `hilserve run` (router + processes) directly.
+run: setup
+	$(BIN)/hilserve demos record --task lift --episodes 20 --out $(DEMOS) --overwrite
+	$(BIN)/hilserve run --task lift --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
+
+# The same learning in one process (the reference loop of the learning benchmark).
+train: setup
 	$(BIN)/hilserve demos record --task lift --episodes 20 --out $(DEMOS) --overwrite
 	$(BIN)/hilserve train --task lift --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
 

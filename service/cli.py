@@ -344,5 +344,254 @@ def _run_job(spec, out: Path, port: int | None) -> None:
         raise typer.Exit(1)
 
 
+# -- the service and its HTTP client ---------------------------------------------------
+
+jobs_app = typer.Typer(help="Talk to a running service: submit, list, show, watch, cancel.")
+datasets_app = typer.Typer(help="Register and list demo datasets on a running service.")
+app.add_typer(jobs_app, name="jobs")
+app.add_typer(datasets_app, name="datasets")
+URL_HELP = "Service URL (HILSERVE_URL)."
+
+
+@app.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="Bind address (HILSERVE_HOST).")] = None,
+    port: Annotated[int | None, typer.Option(help="Port (HILSERVE_PORT).")] = None,
+    data_dir: Annotated[
+        Path | None, typer.Option(help="Data directory (HILSERVE_DATA_DIR).")
+    ] = None,
+) -> None:
+    """Run the REST service (uvicorn) with its zenoh router and job supervisor."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    over = {
+        k: v for k, v in {"host": host, "port": port, "data_dir": data_dir}.items() if v is not None
+    }
+    settings = Settings(**over)
+    console.print(
+        f"hilserve service on http://{settings.host}:{settings.port}  data: {settings.data_dir}"
+    )
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+
+
+def _client(url: str | None):
+    import os
+
+    import httpx
+
+    token = os.environ.get("HILSERVE_API_TOKEN")
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    base = url or os.environ.get("HILSERVE_URL", "http://127.0.0.1:8000")
+    return httpx.Client(base_url=base, headers=headers, timeout=30)
+
+
+def _check(resp):
+    if resp.status_code >= 400:
+        try:
+            detail = resp.json().get("detail")
+        except ValueError:
+            detail = resp.text
+        if isinstance(detail, list):  # pydantic errors: name each field
+            detail = "; ".join(
+                f"{'.'.join(str(p) for p in d['loc'][1:])}: {d['msg']}" for d in detail
+            )
+        _fail(f"HTTP {resp.status_code}: {detail}")
+    return resp.json() if resp.content else None
+
+
+def _job_table(jobs: list[dict]) -> Table:
+    t = Table("id", "state", "task", "env steps", "final success", "reason")
+    for j in jobs:
+        ev = (j.get("result") or {}).get("final_eval") or {}
+        succ = f"{ev['success_rate']:.0%} of {ev['episodes']}" if ev else "-"
+        t.add_row(
+            j["id"],
+            j["state"],
+            j["spec"]["task"],
+            f"{j['env_steps']}/{j['spec']['steps']}",
+            succ,
+            j.get("reason") or "",
+        )
+    return t
+
+
+@jobs_app.command("submit")
+def jobs_submit(
+    spec: Annotated[Path, typer.Argument(help="Job spec JSON (see POST /v1/jobs in /docs).")],
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+    watch: Annotated[bool, typer.Option(help="Follow the job to its end.")] = False,
+) -> None:
+    """Submit a job."""
+    with _client(url) as c:
+        job = _check(c.post("/v1/jobs", json=json.loads(spec.read_text())))
+    console.print(_job_table([job]))
+    if watch:
+        jobs_watch(job["id"], url)
+
+
+@jobs_app.command("list")
+def jobs_list(
+    state: Annotated[str | None, typer.Option(help="Only jobs in this state.")] = None,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """List jobs, newest first."""
+    with _client(url) as c:
+        page = _check(c.get("/v1/jobs", params={"state": state} if state else {}))
+    console.print(_job_table(page["items"]))
+
+
+@jobs_app.command("show")
+def jobs_show(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """Show one job in full."""
+    with _client(url) as c:
+        console.print_json(json.dumps(_check(c.get(f"/v1/jobs/{job_id}"))))
+
+
+@jobs_app.command("cancel")
+def jobs_cancel(
+    job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None
+) -> None:
+    """Cancel a queued or running job."""
+    with _client(url) as c:
+        console.print(_job_table([_check(c.post(f"/v1/jobs/{job_id}/cancel"))]))
+
+
+@jobs_app.command("watch")
+def jobs_watch(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """Follow a job's live event stream with a progress bar, then print its result."""
+    from tqdm import tqdm
+
+    bar, job = None, None
+    with _client(url) as c, c.stream("GET", f"/v1/jobs/{job_id}/events", timeout=None) as r:
+        if r.status_code >= 400:
+            r.read()
+            _check(r)
+        event = None
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: "):
+                data = json.loads(line[6:])
+                if event == "state":
+                    job = data
+                    if bar is None:
+                        bar = tqdm(total=data["spec"]["steps"], unit="step", desc=job_id)
+                    bar.set_postfix(state=data["state"], refresh=True)
+                elif event == "metrics" and bar is not None:
+                    if data.get("kind") == "episode":
+                        bar.n = max(bar.n, data["step"])
+                        bar.refresh()
+                    elif data.get("kind") == "eval":
+                        bar.set_postfix(
+                            state=job["state"] if job else "?",
+                            eval_success=f"{data['success_rate']:.2f}",
+                        )
+    if bar is not None:
+        bar.close()
+    with _client(url) as c:
+        job = _check(c.get(f"/v1/jobs/{job_id}"))
+    console.print(_job_table([job]))
+    if job["state"] != "succeeded":
+        raise typer.Exit(1)
+
+
+@datasets_app.command("add")
+def datasets_add(
+    path: Annotated[Path, typer.Argument(help="LeRobot dataset root on the server.")],
+    task: Annotated[str, typer.Option(help="Task the dataset is for.")] = "lift",
+    name: Annotated[str | None, typer.Option()] = None,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """Register a dataset already on the server's disk; prints its id."""
+    with _client(url) as c:
+        ds = _check(
+            c.post("/v1/datasets", json={"path": str(path.resolve()), "task": task, "name": name})
+        )
+    console.print_json(json.dumps(ds))
+
+
+@datasets_app.command("list")
+def datasets_list(url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """List registered datasets."""
+    with _client(url) as c:
+        rows = _check(c.get("/v1/datasets"))
+    t = Table("id", "name", "task", "transitions", "path")
+    for d in rows:
+        t.add_row(d["id"], d["name"], d["task"], str(d["stats"].get("transitions")), d["path"])
+    console.print(t)
+
+
+@app.command()
+def demo(
+    steps: Annotated[int, typer.Option(min=1, help="Env-step budget of the lift job.")] = 30_000,
+    data_dir: Annotated[Path, typer.Option(help="The service's data directory.")] = Path(
+        "data/service"
+    ),
+    demos_dir: Annotated[Path, typer.Option(help="Where to record the demos.")] = Path(
+        "data/demos/lift"
+    ),
+    port: Annotated[int, typer.Option(help="API port.")] = 8000,
+) -> None:
+    """The main job end to end: start the service, record 20 scripted lift demos, import
+    them, submit a lift job, watch it to its end, print the success table, stop."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    from demos.dataset import record_demos
+
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "HILSERVE_DATA_DIR": str(data_dir), "HILSERVE_PORT": str(port)}
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log = open(data_dir / "service.log", "ab")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve"],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        console.print(f"recording 20 scripted lift demos to {demos_dir} ...")
+        record_demos("lift", 20, demos_dir, noise=0.1, seed=0, overwrite=True)
+        t0 = time.monotonic()
+        while True:
+            try:
+                httpx.get(url + "/v1/health", timeout=2)
+                break
+            except httpx.TransportError:
+                if proc.poll() is not None or time.monotonic() - t0 > 120:
+                    _fail(f"the service did not start; see {data_dir / 'service.log'}")
+                time.sleep(0.3)
+        with _client(url) as c:
+            ds = _check(
+                c.post(
+                    "/v1/datasets",
+                    json={
+                        "path": str(demos_dir.resolve()),
+                        "task": "lift",
+                        "name": "lift scripted demos",
+                    },
+                )
+            )
+            console.print(f"imported dataset {ds['id']}: {ds['stats']['transitions']} transitions")
+            job = _check(
+                c.post("/v1/jobs", json={"task": "lift", "datasets": [ds["id"]], "steps": steps})
+            )
+        console.print(f"submitted job {job['id']}; watching (API: {url}/docs)")
+        jobs_watch(job["id"], url)
+    finally:
+        proc.send_signal(2)
+        try:
+            proc.wait(120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 if __name__ == "__main__":
     app()

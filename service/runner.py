@@ -19,6 +19,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from dataclasses import asdict, dataclass, field
@@ -115,13 +116,27 @@ class JobRunner:
         progress: bool = True,
         hang_after_s: float = 5.0,
         start_timeout_s: float = 120.0,
+        router=None,
+        endpoint: str | None = None,
+        max_restarts: int = 0,
+        on_update=None,
     ):
+        """``router``/``endpoint``: use a router session that already exists (the
+        service's) instead of opening one. ``max_restarts``: respawn a process that exits
+        or stops heartbeating, this many times in all (the learner resumes from its
+        checkpoint, an actor continues its numbering). ``on_update(kind, **info)`` is called
+        from the runner's thread on state changes and progress."""
         self.spec = spec
+        self._router_given = router
+        self.max_restarts = max_restarts
+        self.restarts = 0
+        self.on_update = on_update or (lambda kind, **info: None)
+        self.cancel = threading.Event()
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "logs").mkdir(exist_ok=True)
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.port = port or (None if endpoint else free_port())
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{self.port}"
         self.progress = progress
         self.hang_after_s = hang_after_s
         self.start_timeout_s = start_timeout_s
@@ -179,8 +194,12 @@ class JobRunner:
                 self.stop_process(name)
 
     # -- main loop ----------------------------------------------------------------------
+    def _write_pids(self) -> None:
+        pids = {n: p.pid for n, p in self.procs.items() if p.poll() is None}
+        (self.dir / "pids.json").write_text(json.dumps(pids))
+
     def run(self) -> RunResult:
-        self.router = open_router(self.endpoint)
+        self.router = self._router_given or open_router(self.endpoint)
         self.log = MetricsLog(self.dir / "metrics.jsonl")
         self.monitor = LivenessMonitor(self.router, self.keys, hang_after_s=self.hang_after_s)
         self.metrics_in = Inbox(self.router, f"{self.keys.root}/metrics/**", Metrics)
@@ -191,9 +210,12 @@ class JobRunner:
         reason: str | None = None
         try:
             cmds = role_commands(spec_path, self.spec, self.endpoint, self.dir)
+            self.cmds = cmds
             for name, argv in cmds.items():
                 self._spawn(name, argv)
                 self._wait_alive(name)
+            self._write_pids()
+            self.on_update("running")
             if self.progress:
                 from tqdm import tqdm
 
@@ -216,7 +238,9 @@ class JobRunner:
             self.metrics_in.close()
             self.monitor.close()
             self.log.close()
-            self.router.close()
+            if self._router_given is None:
+                self.router.close()
+            (self.dir / "pids.json").unlink(missing_ok=True)
         return RunResult(reason is None, reason, summary)
 
     def _drain_metrics(self, bar) -> None:
@@ -224,6 +248,8 @@ class JobRunner:
             self.log.write(m.row, m.step, role=m.role, index=m.index, **m.values)
             if m.role == "actor" and m.row == "eval":
                 self.evals.append({"step": m.step, **m.values})
+            if m.role == "actor" and m.row == "episode":
+                self.on_update("progress", env_steps=m.step)
             if bar is not None and m.role == "actor" and m.row == "episode":
                 bar.n = max(bar.n, m.step)
                 last = self.evals[-1]["success_rate"] if self.evals else None
@@ -246,26 +272,55 @@ class JobRunner:
             self._drain_metrics(bar)
             status = self.monitor.status()
             self._note_heartbeats()
-            for name, p in self.procs.items():
+            if self.cancel.is_set():
+                self.event("cancelled")
+                return "cancelled"
+            for name, p in list(self.procs.items()):
                 code = p.poll()
+                problem = None
                 if code is not None:
                     if name in actors and code == 0:
                         continue
                     self.event("process exited", process=name, code=code)
-                    return f"{name} exited with code {code}"
-                state = status.get(name)
-                if state in ("dead", "hung"):
-                    self.event(f"process {state}", process=name)
-                    return f"{name} is {state}"
+                    problem = f"{name} exited with code {code}"
+                elif status.get(name) in ("dead", "hung"):
+                    self.event(f"process {status[name]}", process=name)
+                    problem = f"{name} is {status[name]}"
+                if problem is None:
+                    continue
+                if self.restarts >= self.max_restarts:
+                    if self.max_restarts:
+                        problem += f" (after {self.restarts} restarts)"
+                    return problem
+                self._restart(name, problem)
             if all(self.procs[a].poll() == 0 for a in actors):
                 self.event("actors done")
                 return None
             time.sleep(0.1)
 
+    def _restart(self, name: str, problem: str) -> None:
+        self.restarts += 1
+        p = self.procs[name]
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        deadline = time.monotonic() + 3.0  # let its token's removal arrive before forgetting it
+        while self.monitor.state(name) not in ("dead", "stopped", "unknown"):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        self.monitor.forget(name)
+        self._spawn(name, self.cmds[name])
+        self._wait_alive(name)
+        self._write_pids()
+        self.event("restarted", process=name, problem=problem, restarts=self.restarts)
+        self.on_update("restarted", process=name, restarts=self.restarts, problem=problem)
+
     def _summary(self, reason: str | None, wall: float) -> dict:
         learner = self.last_heartbeats.get("learner/0", {}).get("counters", {})
         summary = {
             "job": self.spec.job,
+            "restarts": self.restarts,
             "ok": reason is None,
             "reason": reason,
             "wall_s": wall,

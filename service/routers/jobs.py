@@ -1,0 +1,209 @@
+"""/v1/jobs: submit, list, show, cancel, delete; metrics, live events, plot, checkpoints, logs."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import shutil
+import tarfile
+import time
+import uuid
+from pathlib import Path
+
+from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.responses import FileResponse, Response, StreamingResponse
+
+from service.schemas import JobOut, JobPage, JobSpecIn, job_out
+from service.store import ACTIVE, FINISHED, JobState
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+def _job(request: Request, job_id: str):
+    job = request.app.state.store.get_job(job_id)
+    if job is None:
+        raise HTTPException(404, f"job {job_id!r} not found")
+    return job
+
+
+def _metrics(run_dir: str, since: float | None = None) -> list[dict]:
+    f = Path(run_dir) / "metrics.jsonl"
+    if not f.exists():
+        return []
+    rows = []
+    for line in f.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # a line being written
+        if since is None or row.get("time", 0) > since:
+            rows.append(row)
+    return rows
+
+
+@router.post("", status_code=201, response_model=JobOut)
+def submit(spec: JobSpecIn, request: Request) -> JobOut:
+    store = request.app.state.store
+    for ds_id in spec.datasets:
+        ds = store.get_dataset(ds_id)
+        if ds is None:
+            raise HTTPException(
+                422, f"datasets: unknown dataset id {ds_id!r} (POST /v1/datasets first)"
+            )
+        if ds.task != spec.task:
+            raise HTTPException(
+                422,
+                f"datasets: {ds_id!r} is a {ds.task!r} dataset, the job's task is {spec.task!r}",
+            )
+    job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+    run_dir = request.app.state.settings.jobs_dir / job_id
+    run_dir.mkdir(parents=True)
+    job = store.add_job(job_id, spec.model_dump(), str(run_dir))
+    request.app.state.supervisor.wake()
+    return job_out(job)
+
+
+@router.get("", response_model=JobPage)
+def list_jobs(
+    request: Request,
+    state: JobState | None = None,
+    offset: int = Query(0, ge=0),
+    limit: int = Query(50, ge=1, le=500),
+) -> JobPage:
+    rows, total = request.app.state.store.list_jobs(state, offset, limit)
+    return JobPage(items=[job_out(j) for j in rows], total=total, offset=offset, limit=limit)
+
+
+@router.get("/{job_id}", response_model=JobOut)
+def show(job_id: str, request: Request) -> JobOut:
+    return job_out(_job(request, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobOut)
+def cancel(job_id: str, request: Request) -> JobOut:
+    store = request.app.state.store
+    job = _job(request, job_id)
+    if job.state in FINISHED:
+        raise HTTPException(409, f"job {job_id} already {job.state}")
+    if job.state == JobState.queued:
+        job = store.update_job(job_id, state=JobState.cancelled, reason="cancelled by request",
+                               finished_at=time.time())  # fmt: skip
+    else:
+        job = store.update_job(job_id, cancel_requested=1)
+        request.app.state.supervisor.cancel(job_id)
+    return job_out(job)
+
+
+@router.delete("/{job_id}", status_code=204)
+def delete(job_id: str, request: Request) -> Response:
+    job = _job(request, job_id)
+    if job.state in ACTIVE:
+        raise HTTPException(409, f"job {job_id} is {job.state}: cancel it first")
+    shutil.rmtree(job.run_dir, ignore_errors=True)
+    request.app.state.store.delete_job(job_id)
+    return Response(status_code=204)
+
+
+@router.get("/{job_id}/metrics")
+def metrics(
+    job_id: str, request: Request, since: float | None = None, kind: str | None = None
+) -> dict:
+    job = _job(request, job_id)
+    rows = _metrics(job.run_dir, since)
+    if kind:
+        rows = [r for r in rows if r.get("kind") == kind]
+    return {"job": job_id, "state": job.state, "rows": rows}
+
+
+@router.get("/{job_id}/events")
+async def events(job_id: str, request: Request) -> StreamingResponse:
+    """Server-Sent Events: ``metrics`` rows as they are written, ``state`` on every change;
+    the stream ends after the job finishes."""
+    job = _job(request, job_id)
+    store = request.app.state.store
+
+    async def stream():
+        since, last_state = 0.0, None
+        while True:
+            j = store.get_job(job_id)
+            if j is None:
+                return
+            if j.state != last_state:
+                last_state = j.state
+                yield f"event: state\ndata: {json.dumps(job_out(j).model_dump())}\n\n"
+            for row in _metrics(job.run_dir, since):
+                since = max(since, row.get("time", since))
+                yield f"event: metrics\ndata: {json.dumps(row)}\n\n"
+            if j.state in FINISHED or await request.is_disconnected():
+                return
+            await asyncio.sleep(0.5)
+
+    return StreamingResponse(stream(), media_type="text/event-stream")
+
+
+@router.get("/{job_id}/plot.png", response_class=FileResponse)
+def plot(job_id: str, request: Request) -> FileResponse:
+    from learners.plots import plot_learning_curve
+
+    job = _job(request, job_id)
+    f = Path(job.run_dir) / "metrics.jsonl"
+    if not f.exists():
+        raise HTTPException(404, f"job {job_id} has no metrics yet")
+    png = Path(job.run_dir) / "learning_curve.png"
+    if not png.exists() or png.stat().st_mtime < f.stat().st_mtime:
+        plot_learning_curve(f, png, title=f"job {job_id} ({job.spec['task']})")
+    return FileResponse(png, media_type="image/png")
+
+
+def _tar(path: Path) -> StreamingResponse:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        tar.add(path, arcname=path.name)
+    buf.seek(0)
+    headers = {"Content-Disposition": f'attachment; filename="{path.name}.tar.gz"'}
+    return StreamingResponse(buf, media_type="application/gzip", headers=headers)
+
+
+@router.get("/{job_id}/checkpoints")
+def checkpoints(job_id: str, request: Request) -> dict:
+    job = _job(request, job_id)
+    root = Path(job.run_dir) / "checkpoints"
+    items = []
+    if root.exists():
+        for d in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").exists() else {}
+            items.append({"name": d.name, "updates": meta.get("updates"), "version": meta.get("version"),
+                          "transitions": meta.get("transitions")})  # fmt: skip
+    latest = (root / "latest").resolve().name if (root / "latest").exists() else None
+    policy = (Path(job.run_dir) / "policy" / "policy.json").exists()
+    return {"job": job_id, "checkpoints": items, "latest": latest, "policy": policy}
+
+
+@router.get("/{job_id}/checkpoints/{name}")
+def checkpoint_download(job_id: str, name: str, request: Request) -> StreamingResponse:
+    job = _job(request, job_id)
+    root = Path(job.run_dir)
+    path = root / "policy" if name == "policy" else root / "checkpoints" / name
+    if "/" in name or name.startswith(".") or not path.is_dir():
+        raise HTTPException(
+            404,
+            f"no checkpoint {name!r} (GET .../checkpoints lists them; 'policy' is the exported actor)",
+        )
+    return _tar(path.resolve())
+
+
+@router.get("/{job_id}/logs")
+def logs(job_id: str, request: Request) -> dict:
+    job = _job(request, job_id)
+    files = sorted((Path(job.run_dir) / "logs").glob("*.mcap"))
+    return {"job": job_id, "files": [{"name": f.name, "bytes": f.stat().st_size} for f in files]}
+
+
+@router.get("/{job_id}/logs/{name}", response_class=FileResponse)
+def log_download(job_id: str, name: str, request: Request) -> FileResponse:
+    job = _job(request, job_id)
+    f = Path(job.run_dir) / "logs" / name
+    if "/" in name or not name.endswith(".mcap") or not f.is_file():
+        raise HTTPException(404, f"no log {name!r}")
+    return FileResponse(f, media_type="application/octet-stream", filename=name)

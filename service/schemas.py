@@ -1,0 +1,137 @@
+"""Request and response models of the REST API (``/v1``)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from robot_io.tasks import TASKS
+
+
+class EvalSchedule(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    every: int = Field(2_500, ge=0, description="Env steps between evaluations (0: none).")
+    episodes: int = Field(20, ge=0, description="Episodes per periodic evaluation.")
+    final_episodes: int = Field(50, ge=0, description="Episodes of the final evaluation.")
+
+
+class LearnerSpec(BaseModel):
+    """SAC learner configuration: any field of ``SACConfig`` under ``sac`` and of
+    ``TrainConfig`` under ``train``; omitted fields keep their documented defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+    algo: Literal["sac"] = "sac"
+    sac: dict[str, Any] = Field(default_factory=dict)
+    train: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("sac")
+    @classmethod
+    def _sac_fields(cls, v: dict) -> dict:
+        from learners.sac import SACConfig
+
+        try:
+            SACConfig.from_dict(v)
+        except TypeError as e:
+            raise ValueError(f"not a SACConfig: {e}") from None
+        return v
+
+    @field_validator("train")
+    @classmethod
+    def _train_fields(cls, v: dict) -> dict:
+        from dataclasses import fields
+
+        from learners.trainer import TrainConfig
+
+        allowed = {f.name for f in fields(TrainConfig)} - {"task", "demos", "steps", "seed", "sac", "bc", "algo", "eval_every", "eval_episodes", "final_eval_episodes"}  # fmt: skip
+        unknown = set(v) - allowed
+        if unknown:
+            raise ValueError(
+                f"unknown TrainConfig fields {sorted(unknown)}; allowed: {sorted(allowed)}"
+            )
+        return v
+
+
+class JobSpecIn(BaseModel):
+    """What a user submits to ``POST /v1/jobs``."""
+
+    model_config = ConfigDict(extra="forbid")
+    task: str = Field("lift", description="Registered task name (GET /v1/tasks).")
+    learner: LearnerSpec = Field(default_factory=LearnerSpec)
+    datasets: list[str] = Field(
+        default_factory=list, description="Dataset ids for the demo buffer."
+    )
+    steps: int = Field(30_000, ge=1, le=10_000_000, description="Env-step budget per actor.")
+    eval: EvalSchedule = Field(default_factory=EvalSchedule)
+    interventions: Literal["none"] = Field(
+        "none", description="Human interventions: 'none' (teleop and 'scripted' come with the interventions stage)."
+    )  # fmt: skip
+    num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
+    seed: int = Field(0, ge=0)
+    pacing: Literal["lockstep", "realtime"] = "lockstep"
+    reward: Literal["sparse", "dense"] = "sparse"
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, v: str) -> str:
+        if v not in TASKS:
+            raise ValueError(f"unknown task {v!r}; registered: {sorted(TASKS)}")
+        return v
+
+
+class JobOut(BaseModel):
+    id: str
+    state: str
+    reason: str | None
+    spec: dict
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    env_steps: int
+    restarts: int
+    result: dict | None
+
+
+class JobPage(BaseModel):
+    items: list[JobOut]
+    total: int
+    offset: int
+    limit: int
+
+
+class DatasetIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    path: str = Field(description="LeRobot v3.0 dataset root on the server.")
+    task: str
+    name: str | None = None
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, v: str) -> str:
+        if v not in TASKS:
+            raise ValueError(f"unknown task {v!r}; registered: {sorted(TASKS)}")
+        return v
+
+
+class DatasetOut(BaseModel):
+    id: str
+    name: str
+    task: str
+    path: str
+    created_at: float
+    stats: dict
+
+
+def job_out(job) -> JobOut:
+    return JobOut(
+        id=job.id, state=job.state, reason=job.reason, spec=job.spec, created_at=job.created_at,
+        started_at=job.started_at, finished_at=job.finished_at, env_steps=job.env_steps,
+        restarts=job.restarts, result=job.result,
+    )  # fmt: skip
+
+
+def dataset_out(ds) -> DatasetOut:
+    return DatasetOut(
+        id=ds.id, name=ds.name, task=ds.task, path=ds.path, created_at=ds.created_at,
+        stats=ds.stats,
+    )  # fmt: skip

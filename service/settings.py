@@ -1,0 +1,42 @@
+"""One settings object for the service: ``HILSERVE_*`` environment variables or a ``.env``
+file, then command-line flags of ``hilserve serve``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HILSERVE_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Path("data/service")
+    """Jobs' run directories, the SQLite store, registered datasets."""
+    host: str = "127.0.0.1"
+    """Bind address of the API (loopback unless asked otherwise)."""
+    port: int = 8000
+    database_url: str | None = None
+    """SQLAlchemy URL; default: SQLite (WAL) at ``data_dir/hilserve.db``. A
+    ``postgresql+psycopg://`` URL works unchanged."""
+    router_listen: str = "tcp/127.0.0.1:7447"
+    """The zenoh router the service opens (embedded: no zenohd needed)."""
+    router_connect: str | None = None
+    """Connect job processes to this remote router instead of the embedded one."""
+    api_token: SecretStr | None = None
+    """When set, every request needs ``Authorization: Bearer <token>``."""
+    max_concurrent_jobs: int = Field(1, ge=1)
+    """Jobs running at once; the others stay queued (one lift job uses both cores here)."""
+    max_body_bytes: int = 1 << 20
+    """Largest JSON request body."""
+    max_restarts: int = Field(3, ge=0)
+    """Restarts of a crashed robot or actor (learner: from its checkpoint) per job."""
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'hilserve.db').resolve()}"
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"

@@ -1,0 +1,199 @@
+"""The supervisor: runs queued jobs (at most ``max_concurrent_jobs`` at once), each as a
+:class:`JobRunner` over the service's own zenoh router, and keeps the store in step.
+
+- queued -> starting -> running -> succeeded | failed | cancelled; a failure records why;
+- a crashed or hung robot, actor or learner is restarted, ``max_restarts`` times per job
+  (the learner resumes from its checkpoint; the actor continues its numbering);
+- on service start, jobs left ``starting``/``running`` by a previous service are
+  reconciled: their leftover processes are killed and the job is queued again, to resume
+  from its last checkpoint (or failed with the reason once its restarts are spent).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+from robot_io.link import open_router
+from service.runner import JobRunner, JobSpec
+from service.settings import Settings
+from service.store import JobState, Store
+
+
+def spec_to_runner(job_id: str, spec: dict, dataset_paths: list[str]) -> JobSpec:
+    """The REST job spec (``JobSpecIn`` as a dict) as the runner's :class:`JobSpec`."""
+    from learners.sac import SACConfig
+    from learners.trainer import TrainConfig
+    from robot_io.actor import ActorConfig
+
+    ev = spec["eval"]
+    learner = spec["learner"]
+    train = TrainConfig(
+        task=spec["task"], demos=dataset_paths, steps=spec["steps"], seed=spec["seed"],
+        reward=spec["reward"], eval_every=ev["every"], eval_episodes=ev["episodes"],
+        final_eval_episodes=ev["final_episodes"], sac=SACConfig.from_dict(learner["sac"]),
+        **learner["train"],
+    )  # fmt: skip
+    actor = ActorConfig(
+        task=spec["task"], steps=spec["steps"], seed=spec["seed"], eval_every=ev["every"],
+        eval_episodes=ev["episodes"], final_eval_episodes=ev["final_episodes"],
+        eval_at_start=ev["episodes"] > 0,
+    )  # fmt: skip
+    return JobSpec(job=job_id, train=train, actor=actor, pacing=spec["pacing"],
+                   num_actors=spec["num_actors"])  # fmt: skip
+
+
+def _kill_leftovers(run_dir: Path, job_id: str) -> int:
+    """Kill processes a previous service left for this job (checked by their command line)."""
+    f = run_dir / "pids.json"
+    if not f.exists():
+        return 0
+    killed = 0
+    for pid in json.loads(f.read_text()).values():
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if job_id in cmdline:
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed += 1
+            except ProcessLookupError:
+                pass
+    f.unlink(missing_ok=True)
+    return killed
+
+
+class Supervisor:
+    def __init__(self, settings: Settings, store: Store):
+        self.settings, self.store = settings, store
+        self.router = None
+        self.endpoint = settings.router_connect or settings.router_listen
+        self.runners: dict[str, JobRunner] = {}
+        self.threads: dict[str, threading.Thread] = {}
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.started_at = time.time()
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def start(self) -> None:
+        if self.settings.router_connect is None:
+            self.router = open_router(self.settings.router_listen)
+        else:
+            from robot_io.link import open_session
+
+            self.router = open_session(self.settings.router_connect)
+        self.reconcile()
+        self._thread = threading.Thread(target=self._loop, name="supervisor", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Service shutdown: running jobs are stopped (the learner checkpoints) and stay
+        ``running`` in the store, so the next service start resumes them."""
+        self._stop.set()
+        self._wake.set()
+        for r in list(self.runners.values()):
+            r.cancel.set()
+        for th in list(self.threads.values()):
+            th.join(120)
+        if self._thread is not None:
+            self._thread.join(10)
+        if self.router is not None:
+            self.router.close()
+
+    def reconcile(self) -> None:
+        for job in self.store.jobs_in({JobState.starting, JobState.running}):
+            killed = _kill_leftovers(Path(job.run_dir), job.id)
+            if job.restarts >= self.settings.max_restarts:
+                self.store.update_job(
+                    job.id, state=JobState.failed, finished_at=time.time(),
+                    reason=f"the service restarted while the job ran, and its {job.restarts} restarts are spent",
+                )  # fmt: skip
+                continue
+            self.store.update_job(
+                job.id, state=JobState.queued, restarts=job.restarts + 1,
+                reason=f"requeued to resume after a service restart ({killed} leftover processes killed)",
+            )  # fmt: skip
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def cancel(self, job_id: str) -> None:
+        runner = self.runners.get(job_id)
+        if runner is not None:
+            runner.cancel.set()
+
+    # -- loop ---------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            if self._stop.is_set():
+                return
+            for jid, th in list(self.threads.items()):
+                if not th.is_alive():
+                    self.threads.pop(jid)
+                    self.runners.pop(jid, None)
+            free = self.settings.max_concurrent_jobs - len(self.threads)
+            if free <= 0:
+                continue
+            for job in self.store.jobs_in({JobState.queued})[:free]:
+                self._launch(job)
+
+    def _launch(self, job) -> None:
+        paths = []
+        for ds_id in job.spec.get("datasets", []):
+            ds = self.store.get_dataset(ds_id)
+            if ds is None:
+                self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
+                                      reason=f"dataset {ds_id} no longer exists")  # fmt: skip
+                return
+            paths.append(ds.path)
+        spec = spec_to_runner(job.id, job.spec, paths)
+        self.store.update_job(job.id, state=JobState.starting, started_at=time.time())
+
+        def on_update(kind: str, **info) -> None:
+            if kind == "running":
+                self.store.update_job(job.id, state=JobState.running)
+            elif kind == "progress":
+                self.store.update_job(job.id, env_steps=info["env_steps"])
+            elif kind == "restarted":
+                j = self.store.get_job(job.id)
+                self.store.update_job(job.id, restarts=(j.restarts if j else 0) + 1)
+
+        runner = JobRunner(
+            spec, job.run_dir, progress=False, router=self.router, endpoint=self.endpoint,
+            max_restarts=self.settings.max_restarts, on_update=on_update,
+        )  # fmt: skip
+        self.runners[job.id] = runner
+
+        def run() -> None:
+            try:
+                result = runner.run()
+            except Exception as e:  # the store must never say "running" for a dead runner
+                self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
+                                      reason=f"runner error: {e!r}")  # fmt: skip
+                return
+            if self._stop.is_set() and result.reason == "cancelled":
+                return  # service shutdown: stays running, resumed by the next reconcile()
+            j = self.store.get_job(job.id)
+            if result.ok:
+                state, reason = JobState.succeeded, None
+            elif j is not None and j.cancel_requested:
+                state, reason = JobState.cancelled, "cancelled by request"
+            else:
+                state, reason = JobState.failed, result.reason
+            self.store.update_job(
+                job.id, state=state, reason=reason, finished_at=time.time(),
+                result={k: result.summary.get(k) for k in ("final_eval", "steps_to_90", "lost_transitions", "wall_s", "restarts")},
+            )  # fmt: skip
+            self._wake.set()
+
+        th = threading.Thread(target=run, name=f"job-{job.id}", daemon=True)
+        self.threads[job.id] = th
+        th.start()

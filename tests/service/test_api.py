@@ -1,0 +1,203 @@
+"""The REST service under a real uvicorn (`hilserve serve` as a process) on loopback, driven
+over HTTP, with real job processes behind it."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from robot_io.link import free_port
+
+TINY = {
+    "task": "lift",
+    "learner": {
+        "sac": {"hidden": [64, 64], "batch_size": 64},
+        "train": {"pretrain_steps": 50, "learning_starts": 32, "actor_warmup_steps": 64},
+    },
+    "eval": {"every": 0, "episodes": 1, "final_episodes": 2},
+}
+
+
+class Service:
+    def __init__(self, data_dir: Path, token: str | None = None):
+        self.data_dir, self.token = data_dir, token
+        self.port, self.router_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        env = {**os.environ, "HILSERVE_DATA_DIR": str(self.data_dir),
+               "HILSERVE_PORT": str(self.port), "HILSERVE_MAX_RESTARTS": "2",
+               "HILSERVE_ROUTER_LISTEN": f"tcp/127.0.0.1:{self.router_port}"}  # fmt: skip
+        if self.token:
+            env["HILSERVE_API_TOKEN"] = self.token
+        log = open(self.data_dir.parent / f"service-{self.port}.log", "ab")  # noqa: SIM115
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env,
+                                     stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120:
+            try:
+                if (
+                    httpx.get(
+                        self.url + "/v1/health", headers=self.headers(), timeout=2
+                    ).status_code
+                    < 500
+                ):
+                    return
+            except httpx.TransportError:
+                time.sleep(0.2)
+        raise AssertionError("service did not start")
+
+    def headers(self) -> dict:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers=self.headers(), timeout=30)
+
+    def kill(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(120)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@pytest.fixture()
+def service(tmp_path):
+    svc = Service(tmp_path / "data")
+    svc.start()
+    yield svc
+    svc.stop()
+
+
+def wait_job(c: httpx.Client, job_id: str, states: set[str], timeout: float = 300) -> dict:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        job = c.get(f"/v1/jobs/{job_id}").json()
+        if job["state"] in states:
+            return job
+        time.sleep(0.3)
+    raise AssertionError(f"job {job_id} not in {states} after {timeout} s: {job}")
+
+
+def submit(c, dataset: str, steps: int) -> dict:
+    r = c.post("/v1/jobs", json={**TINY, "datasets": [dataset], "steps": steps})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
+    with service.client() as c:
+        assert c.get("/v1/health").json()["ok"] is True
+        r = c.post("/v1/jobs", json={"task": "lift", "steps": "many"})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "steps"]
+        r = c.post("/v1/jobs", json={"task": "fly"})
+        assert r.status_code == 422 and "unknown task 'fly'" in r.text
+        r = c.post("/v1/jobs", json={"task": "lift", "learner": {"sac": {"gama": 0.9}}})
+        assert r.status_code == 422 and "gama" in r.text
+        r = c.post("/v1/jobs", json={"task": "lift", "datasets": ["ds-nope"]})
+        assert r.status_code == 422 and "unknown dataset id 'ds-nope'" in r.text
+        r = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "stack"})
+        assert r.status_code == 422 and "observation.state" in r.text
+        assert c.get("/v1/jobs/nope").status_code == 404
+        big = {"task": "lift", "learner": {"train": {"x" * 2_000_000: 1}}}
+        assert c.post("/v1/jobs", json=big).status_code == 413
+
+
+def test_a_job_runs_to_success_and_another_is_cancelled(service, lift_demos):
+    with service.client() as c:
+        ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+        assert ds["stats"]["transitions"] > 0
+        job = submit(c, ds["id"], 160)
+        assert job["state"] == "queued"
+        seen = {wait_job(c, job["id"], {"running", "succeeded"})["state"]}
+        done = wait_job(c, job["id"], {"succeeded", "failed"})
+        assert done["state"] == "succeeded", done
+        assert seen & {"running", "succeeded"}
+        assert done["result"]["lost_transitions"] == 0
+        assert done["result"]["final_eval"]["episodes"] == 2
+        rows = c.get(f"/v1/jobs/{job['id']}/metrics", params={"kind": "eval"}).json()["rows"]
+        assert rows and rows[-1]["episodes"] == 2
+        png = c.get(f"/v1/jobs/{job['id']}/plot.png")
+        assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+        ck = c.get(f"/v1/jobs/{job['id']}/checkpoints").json()
+        assert ck["latest"] and ck["policy"]
+        tar = c.get(f"/v1/jobs/{job['id']}/checkpoints/policy")
+        assert tar.status_code == 200 and tar.content[:2] == b"\x1f\x8b"
+        logs = c.get(f"/v1/jobs/{job['id']}/logs").json()["files"]
+        mcap = c.get(f"/v1/jobs/{job['id']}/logs/{logs[0]['name']}")
+        assert mcap.content[:5] == b"\x89MCAP"
+        assert c.get("/v1/jobs", params={"state": "succeeded"}).json()["total"] == 1
+
+        long = submit(c, ds["id"], 100_000)
+        wait_job(c, long["id"], {"running"})
+        assert c.delete(f"/v1/jobs/{long['id']}").status_code == 409  # still running
+        assert c.post(f"/v1/jobs/{long['id']}/cancel").status_code == 200
+        end = wait_job(c, long["id"], {"cancelled", "failed", "succeeded"}, timeout=120)
+        assert end["state"] == "cancelled", end
+        assert c.delete(f"/v1/jobs/{long['id']}").status_code == 204
+        assert c.get(f"/v1/jobs/{long['id']}").status_code == 404
+
+
+def test_a_killed_actor_is_restarted_and_the_job_finishes(service, lift_demos):
+    import json
+
+    with service.client() as c:
+        ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+        job = submit(c, ds["id"], 600)
+        wait_job(c, job["id"], {"running"})
+        t0 = time.monotonic()
+        while c.get(f"/v1/jobs/{job['id']}").json()["env_steps"] == 0:
+            assert time.monotonic() - t0 < 120
+            time.sleep(0.2)
+        pids = json.loads((service.data_dir / "jobs" / job["id"] / "pids.json").read_text())
+        os.kill(pids["actor/0"], signal.SIGKILL)
+        done = wait_job(c, job["id"], {"succeeded", "failed"})
+        assert done["state"] == "succeeded", done
+        assert done["restarts"] >= 1 and done["result"]["restarts"] >= 1
+
+
+def test_a_service_restart_mid_job_resumes_it(tmp_path, lift_demos):
+    svc = Service(tmp_path / "data")
+    svc.start()
+    try:
+        with svc.client() as c:
+            ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+            job = submit(c, ds["id"], 400)
+            wait_job(c, job["id"], {"running"})
+        svc.kill()  # no clean shutdown: the store still says running
+        svc.start()
+        with svc.client() as c:
+            after = c.get(f"/v1/jobs/{job['id']}").json()
+            assert after["state"] in {"queued", "starting", "running"}
+            assert after["restarts"] == 1 and "service restart" in after["reason"]
+            done = wait_job(c, job["id"], {"succeeded", "failed"})
+            assert done["state"] == "succeeded", done
+    finally:
+        svc.stop()
+
+
+def test_token_is_required_when_set(tmp_path):
+    svc = Service(tmp_path / "data", token="s3cret")
+    svc.start()
+    try:
+        assert httpx.get(svc.url + "/v1/jobs").status_code == 401
+        bad = {"Authorization": "Bearer nope"}
+        assert httpx.get(svc.url + "/v1/jobs", headers=bad).status_code == 401
+        with svc.client() as c:
+            assert c.get("/v1/jobs").status_code == 200
+    finally:
+        svc.stop()
