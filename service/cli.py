@@ -584,7 +584,12 @@ def demo(
                 c.post("/v1/jobs", json={"task": "lift", "datasets": [ds["id"]], "steps": steps})
             )
         console.print(f"submitted job {job['id']}; watching (API: {url}/docs)")
-        jobs_watch(job["id"], url)
+        try:
+            jobs_watch(job["id"], url)
+        finally:
+            console.print(
+                f"job files: {data_dir / 'jobs' / job['id']} (logs/*.mcap, metrics.jsonl, learning_curve.png, policy/)"
+            )
     finally:
         proc.send_signal(2)
         try:
