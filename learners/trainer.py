@@ -21,9 +21,14 @@ from learners.buffer import MixedSampler, ReplayBuffer, add_transition
 from learners.checkpoint import export_actor, save_checkpoint
 from learners.networks import TanhGaussianActor
 from learners.sac import SAC, SACConfig
-from robot_io.tasks import TaskEnv, get_task, import_robosuite, make_env
-
-EVAL_SEED_BASE = 1_000_000  # evaluation episodes never reuse a training seed
+from robot_io.tasks import (
+    EVAL_SEED_BASE,
+    TaskEnv,
+    get_task,
+    import_robosuite,
+    make_env,
+    train_seed_base,
+)
 
 
 @dataclass
@@ -286,7 +291,7 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     run_eval(0, cfg.eval_episodes)
 
     bar = _Progress(cfg.steps, f"sac {spec.name}", progress)
-    episode, ep_seed = 0, cfg.seed * 1_000_003
+    episode, ep_seed = 0, train_seed_base(cfg.seed)
     obs = env.reset(seed=ep_seed)
     ep_ret = 0.0
     for step in range(1, cfg.steps + 1):

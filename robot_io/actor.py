@@ -37,9 +37,7 @@ from robot_io.messages import (
     floats,
 )
 from robot_io.safety import SafetyConfig, SafetyLayer
-from robot_io.tasks import TaskSpec, get_task
-
-EVAL_SEED_BASE = 1_000_000  # = learners.trainer.EVAL_SEED_BASE
+from robot_io.tasks import EVAL_SEED_BASE, TaskSpec, get_task, train_seed_base
 
 
 class RobotUnavailable(RuntimeError):
@@ -391,7 +389,7 @@ class Actor:
         if cfg.eval_at_start and cfg.eval_episodes:
             self.evaluate(cfg.eval_episodes)
         next_eval = cfg.eval_every or None
-        ep_base = cfg.seed * 1_000_003 + self.index * 100_000  # = the trainer's seeds
+        ep_base = train_seed_base(cfg.seed, self.index)  # the trainer's seeds
         episode = self.train_steps  # after a restart: fresh episode numbers and seeds
         t0 = time.time()
         while self.train_steps < cfg.steps and not stop.is_set():

@@ -20,6 +20,17 @@ import numpy as np
 
 RewardMode = Literal["dense", "sparse"]
 
+# Episode seeds: scripted demos are recorded from seed 0 up, training episodes from
+# TRAIN_SEED_OFFSET up, evaluation from EVAL_SEED_BASE up: no two sets share an initial state.
+TRAIN_SEED_OFFSET = 500_000
+EVAL_SEED_BASE = 1_000_000
+
+
+def train_seed_base(seed: int, actor: int = 0) -> int:
+    """First episode seed of a training run (``+ episode`` for the following ones)."""
+    return TRAIN_SEED_OFFSET + seed * 1_000_003 + actor * 100_000
+
+
 # Offscreen rendering (cameras) without a display.
 os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     """Jobs running at once; the others stay queued (one lift job uses both cores here)."""
     max_body_bytes: int = 1 << 20
     """Largest JSON request body."""
+    start_jobs: bool = True
+    """False: accept and queue jobs but start none (maintenance; the API fuzz test)."""
     max_restarts: int = Field(3, ge=0)
     """Restarts of a crashed robot or actor (learner: from its checkpoint) per job."""
 

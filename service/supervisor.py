@@ -140,7 +140,7 @@ class Supervisor:
                     self.threads.pop(jid)
                     self.runners.pop(jid, None)
             free = self.settings.max_concurrent_jobs - len(self.threads)
-            if free <= 0:
+            if free <= 0 or not self.settings.start_jobs:
                 continue
             for job in self.store.jobs_in({JobState.queued})[:free]:
                 self._launch(job)
