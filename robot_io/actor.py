@@ -38,6 +38,7 @@ from robot_io.messages import (
 )
 from robot_io.safety import SafetyConfig, SafetyLayer
 from robot_io.tasks import EVAL_SEED_BASE, TaskSpec, get_task, train_seed_base
+from robot_io.teleop import TeleopArbiter
 
 
 class RobotUnavailable(RuntimeError):
@@ -64,6 +65,8 @@ class ActorConfig:
     step_timeout_s: float = 10.0
     final_sync_timeout_s: float = 300.0
     """How long the final evaluation waits for weights that cover every transition sent."""
+    teleop_hold_timeout_s: float = 0.3
+    """A teleop client silent this long while intervening hands control back to the policy."""
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
@@ -100,9 +103,7 @@ class RobotClient:
             self.counters["reset_retries"] += 1
         raise RobotUnavailable(f"robot {self.index}: no reply to reset within {timeout:.0f} s")
 
-    def step(
-        self, episode: int, step: int, action: np.ndarray, source: str, version: int, timeout: float
-    ) -> Observation:
+    def _send(self, episode, step, action, source, version) -> None:
         self._seq += 1
         cmd = ActionCommand(
             seq=self._seq,
@@ -114,11 +115,29 @@ class RobotClient:
             policy_version=version,
         )
         self.cmd_pub.put(encode(cmd))
+
+    def step(
+        self,
+        episode: int,
+        step: int,
+        action: np.ndarray,
+        source: str,
+        version: int,
+        timeout: float,
+        refresh=None,
+    ) -> Observation:
+        """Command ``step`` and wait for its observation. ``refresh()`` (realtime pacing) is
+        called every few ms while waiting; a newer action it returns is sent at once, and the
+        robot, holding the newest command, executes it at its next control slot."""
+        self._send(episode, step, action, source, version)
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
-            obs = self.obs_in.get(timeout=left)
+            obs = self.obs_in.get(timeout=min(left, 0.005) if refresh else left)
             if obs is None:
-                break
+                if refresh is not None and (newer := refresh()) is not None:
+                    self._send(episode, step, newer[0], newer[1], version)
+                    self.counters["refreshed_cmds"] += 1
+                continue
             if obs.episode == episode and obs.step == step:
                 return obs
             self.counters["stale_obs"] += 1
@@ -198,12 +217,17 @@ class Actor:
         cfg: ActorConfig,
         index: int = 0,
         robot: int | None = None,
+        realtime: bool = False,
     ):
-        self.cfg, self.index = cfg, index
+        self.cfg, self.index, self.realtime = cfg, index, realtime
         self.spec: TaskSpec = get_task(cfg.task)
         self.counters: Counter = Counter()
         self.robot = RobotClient(session, keys, index if robot is None else robot, self.counters)
         self.safety = SafetyLayer(self.spec, cfg.safety, self.counters)
+        self.teleop = TeleopArbiter(
+            session, keys, self.robot.index, self.spec.action_dim, self.counters,
+            hold_timeout_s=cfg.teleop_hold_timeout_s,
+        )  # fmt: skip
         self.slot = PolicySlot(session, keys, self.counters)
         self.tr_pub = session.declare_publisher(
             keys.transitions, congestion_control=zenoh.CongestionControl.BLOCK
@@ -279,22 +303,41 @@ class Actor:
 
     # -- episodes -----------------------------------------------------------------------
     def episode(self, episode: int, seed: int, train: bool) -> dict:
+        """One episode. In training episodes a teleop client may take over: its actions are
+        executed (through the safety layer) and recorded with ``is_intervention``; its
+        episode labels override the task's success flag and end the episode."""
         cfg = self.cfg
         t0 = time.time()
         o = self.robot.reset(episode, seed, cfg.step_timeout_s)
-        ret, steps, source = 0.0, 0, "policy" if train else "eval"
+        ret, steps = 0.0, 0
+        interventions, takeovers0 = 0, self.counters["teleop.takeovers"]
+        label: str | None = None
         while True:
             self.presence.beat()
+            events = self.teleop.poll(episode, o.step)
+            human = self.teleop.human_action() if train else None
             if train:
                 self.maybe_swap()
+                label = next((e for e in events if e in ("success", "failure", "reset")), None)
             obs = np.asarray(o.obs, dtype=np.float32)
-            action = self.safety(obs, self._act(obs, deterministic=not train))
+            if human is not None:
+                action, source = self.safety(obs, human), "human"
+                interventions += 1
+            else:
+                action = self.safety(obs, self._act(obs, deterministic=not train))
+                source = "policy" if train else "eval"
             t = time.perf_counter()
+            refresh = self._teleop_refresh(episode, o, action) if self.realtime and train else None
             nxt = self.robot.step(
-                episode, o.step + 1, action, source, self.version, cfg.step_timeout_s
+                episode, o.step + 1, action, source, self.version, cfg.step_timeout_s, refresh
             )
             self.counters["robot_wait_us"] += int((time.perf_counter() - t) * 1e6)
-            ret += nxt.reward
+            reward, terminated, truncated = nxt.reward, nxt.terminated, nxt.truncated
+            if label == "success":  # the human's label wins over the task's flag
+                reward, terminated, truncated = 1.0, True, False
+            elif label in ("failure", "reset"):
+                terminated, truncated = False, True
+            ret += reward
             steps += 1
             if train:
                 self.train_steps += 1
@@ -302,11 +345,11 @@ class Actor:
                     (
                         o.obs,
                         nxt.action,
-                        nxt.reward,
+                        reward,
                         nxt.obs,
-                        nxt.terminated,
-                        nxt.truncated,
-                        False,
+                        terminated,
+                        truncated,
+                        human is not None,
                         self.version,
                         episode,
                         nxt.step,
@@ -315,22 +358,45 @@ class Actor:
                 if len(self._batch) >= cfg.batch_size:
                     self.flush()
             o = nxt
-            if nxt.terminated or nxt.truncated or (train and self.train_steps >= cfg.steps):
+            if terminated or truncated or (train and self.train_steps >= cfg.steps):
                 break
         if train:
             self.flush()
+        success = {"success": True, "failure": False}.get(label, bool(o.success))
         hz = self.spec.control_freq
+        self.counters["intervention_steps"] += interventions
         return {
             "episode": episode,
             "seed": seed,
             "ret": ret,
             "length": steps,
-            "success": bool(o.success),
-            "cycle_time_s": steps / hz if o.success else None,
+            "success": success,
+            "label": label,
+            "cycle_time_s": steps / hz if success else None,
             "wall_s": time.time() - t0,
-            "interventions": 0,
+            "interventions": interventions,
+            "intervention_rate": interventions / max(steps, 1),
+            "takeovers": self.counters["teleop.takeovers"] - takeovers0,
             "policy_version": self.version,
         }
+
+    def _teleop_refresh(self, episode: int, o: Observation, sent: np.ndarray):
+        """While a realtime robot runs its control slot, pick up new human commands."""
+        last = [np.asarray(sent)]
+        obs = np.asarray(o.obs, dtype=np.float32)
+
+        def refresh():
+            self.teleop.poll(episode, o.step)  # events wait for the next step's poll
+            human = self.teleop.human_action()
+            if human is None:
+                return None
+            a = self.safety(obs, human)
+            if np.array_equal(a, last[0]):
+                return None
+            last[0] = a
+            return a, "human"
+
+        return refresh
 
     def evaluate(self, episodes: int) -> dict:
         self.presence.beat("evaluating")
@@ -402,7 +468,8 @@ class Actor:
                 steps_per_s=self.train_steps / max(time.time() - t0, 1e-9),
                 **{k: v for k, v in self.counters.items() if k.startswith("safety.")},
             )
-            if next_eval and self.train_steps >= next_eval and self.train_steps < cfg.steps:
+            due = next_eval and self.train_steps >= next_eval and self.train_steps < cfg.steps
+            if due and cfg.eval_episodes:
                 self.evaluate(cfg.eval_episodes)
                 while next_eval <= self.train_steps:
                     next_eval += cfg.eval_every
@@ -430,20 +497,21 @@ class Actor:
 
     def close(self, state: str = "stopped") -> None:
         self.presence.close(state)
+        self.teleop.close()
         self.robot.close()
         self.slot.close()
         self.tr_pub.undeclare()
         self.metrics_pub.undeclare()
 
 
-def main(job: str, connect: str, cfg: ActorConfig, index: int = 0) -> dict:
+def main(job: str, connect: str, cfg: ActorConfig, index: int = 0, realtime: bool = False) -> dict:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     torch.set_num_threads(1)
     stop = install_stop_handlers()
     session = open_session(connect)
-    actor = Actor(session, Keys(job), cfg, index=index)
+    actor = Actor(session, Keys(job), cfg, index=index, realtime=realtime)
     state = "stopped"
     try:
         out = actor.run(stop)

@@ -50,6 +50,9 @@ class Keys:
     def teleop(self, i: int = 0) -> str:
         return f"{self.root}/teleop/{i}"
 
+    def teleop_status(self, i: int = 0) -> str:
+        return f"{self.root}/teleop/{i}/status"
+
     @property
     def transitions(self) -> str:
         return f"{self.root}/transitions"

@@ -155,7 +155,25 @@ class TeleopCommand(Message):
     client: str
     action: list[float]
     intervene: bool = False
+    """Held = the human is in control; a silent client loses control after a timeout."""
     event: Literal["success", "failure", "reset"] | None = None
+    """Episode label (overrides the task's success flag) or reset/re-record."""
+    takeover: bool = False
+    """Take control from another client that still holds it."""
+
+
+class TeleopStatus(Message):
+    """actor -> teleop clients: who controls the robot, and why a command was refused."""
+
+    kind: ClassVar[str] = "teleop_status"
+    robot: int = 0
+    controller: str | None = None
+    intervening: bool = False
+    episode: int = -1
+    step: int = 0
+    refused: str | None = None
+    """Set on the status sent in answer to a refused command: the reason."""
+    refused_client: str | None = None
 
 
 class Metrics(Message):
@@ -189,6 +207,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     PolicyWeights,
     PolicyVersion,
     TeleopCommand,
+    TeleopStatus,
     Metrics,
     Heartbeat,
 )

@@ -219,7 +219,8 @@ def actor(
     from robot_io.actor import main
     from service.runner import JobSpec
 
-    out = main(job, connect, JobSpec.load(spec).actor, index=index)
+    js = JobSpec.load(spec)
+    out = main(job, connect, js.actor, index=index, realtime=js.pacing == "realtime")
     console.print_json(json.dumps(out, default=str))
 
 
@@ -342,6 +343,19 @@ def _run_job(spec, out: Path, port: int | None) -> None:
     console.print(f"run dir: {out}  (metrics.jsonl, logs/*.mcap, checkpoints/, summary.json)")
     if not result.ok:
         raise typer.Exit(1)
+
+
+@app.command()
+def teleop(
+    job: Annotated[str, typer.Option(help="Job id.")],
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    robot: Annotated[int, typer.Option(min=0, help="Robot index.")] = 0,
+    gamepad: Annotated[str, typer.Option(help="auto, off, or a /dev/input/js* path.")] = "auto",
+) -> None:
+    """Take over a robot from a terminal (keyboard; a gamepad when present)."""
+    from robot_io.teleop_client import main
+
+    main(job, connect, robot=robot, gamepad=gamepad)
 
 
 # -- the service and its HTTP client ---------------------------------------------------

@@ -68,7 +68,7 @@ def submit(spec: JobSpecIn, request: Request) -> JobOut:
 def list_jobs(
     request: Request,
     state: JobState | None = None,
-    offset: int = Query(0, ge=0),
+    offset: int = Query(0, ge=0, le=2**31 - 1),
     limit: int = Query(50, ge=1, le=500),
 ) -> JobPage:
     rows, total = request.app.state.store.list_jobs(state, offset, limit)

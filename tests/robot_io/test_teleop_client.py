@@ -1,0 +1,89 @@
+"""The terminal teleop client, driven through a pseudo-terminal: its keys move a real arm
+through a real actor, over real zenoh."""
+
+from __future__ import annotations
+
+import os
+import select
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from robot_io.actor import Actor, ActorConfig
+from robot_io.link import Inbox, Keys, free_port, open_router, open_session
+from robot_io.messages import TransitionBatch
+from robot_io.robot import RobotServer
+from robot_io.tasks import get_task, make_env
+
+
+def read_all(fd, seconds: float) -> str:
+    out, t_end = b"", time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        r, _, _ = select.select([fd], [], [], 0.05)
+        if r:
+            try:
+                out += os.read(fd, 4096)
+            except OSError:
+                break
+    return out.decode(errors="replace")
+
+
+def test_keys_in_a_terminal_move_the_arm():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    keys = Keys("tty")
+    rs, asess, ssess = open_session(endpoint), open_session(endpoint), open_session(endpoint)
+    env = make_env("lift")
+    server = RobotServer(rs, keys, env)
+    stop = threading.Event()
+    threading.Thread(target=server.run, args=(stop,), daemon=True).start()
+    sink = Inbox(ssess, keys.transitions, TransitionBatch)
+    cfg = ActorConfig(steps=1_000_000, eval_episodes=0, final_eval_episodes=0,
+                      eval_at_start=False, wait_for_policy=False, batch_size=8)  # fmt: skip
+    actor = Actor(asess, keys, cfg)
+    ath = threading.Thread(target=actor.run, args=(stop,), daemon=True)
+    ath.start()
+    master, slave = os.openpty()
+    cmd = [sys.executable, "-m", "service.cli", "teleop", "--job", "tty", "--connect",
+           endpoint, "--gamepad", "off"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, start_new_session=True)
+    os.close(slave)
+    try:
+        banner = read_all(master, 20)
+        assert "hilserve teleop (keyboard)" in banner, banner
+        sink.drain()
+        os.write(master, b"i")  # intervene on
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:  # hold "r" (up): the terminal repeats it
+            os.write(master, b"r")
+            time.sleep(0.03)
+        screen = read_all(master, 0.5)
+        assert "in control: HUMAN" in screen, screen[-500:]
+        os.write(master, b"i")  # let go
+        time.sleep(0.5)
+        rows = [(b.obs[i], b.action[i], b.episode[i]) for b in sink.drain() for i in range(b.n)
+                if b.is_intervention[i]]  # fmt: skip
+        assert len(rows) > 20
+        up = [a for _, a, _ in rows if a[2] > 0]
+        assert len(up) > 10 and all(np.isclose(a[2], 0.5) or a[2] < 0.5 for a in up)
+        z = get_task("lift").obs_slices()["robot0_eef_pos"].start + 2
+        ep = rows[0][2]
+        zs = [o[z] for o, _, e in rows if e == ep]
+        assert zs[-1] > zs[0] + 0.02, (zs[0], zs[-1])  # the arm went up by > 2 cm
+        os.write(master, b"x")
+        assert proc.wait(20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+        stop.set()
+        ath.join(10)
+        actor.close()
+        server.close()
+        sink.close()
+        for s in (rs, asess, ssess, router):
+            s.close()
+        env.close()
