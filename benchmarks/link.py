@@ -20,7 +20,6 @@ import json
 import multiprocessing as mp
 import statistics
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -125,7 +124,7 @@ def link_loop(steps: int, record: bool, workdir: Path) -> dict:
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
     from robot_io.tasks import get_task
-    from service.runner import JobSpec
+    from service.runner import JobSpec, role_commands
 
     job = f"bench{int(time.time() * 1000) % 10**8}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -141,28 +140,17 @@ def link_loop(steps: int, record: bool, workdir: Path) -> dict:
     js = JobSpec(job=job, train=TrainConfig(task=TASK), actor=actor_cfg)
     spec_path = workdir / f"{job}.json"
     js.save(spec_path)
-    base = [sys.executable, "-m", "service.cli"]
-    common = ["--job", job, "--connect", endpoint]
+    cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
     procs = []
-    logdir = workdir / job
+    logdir = workdir / job / "logs"
     try:
-        if record:
+        for name in (["recorder/0"] if record else []) + ["robot/0"]:
             procs.append(
-                subprocess.Popen([*base, "record", *common, "--out", str(logdir)],
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            )  # fmt: skip
-            while monitor.state("recorder/0") != "alive":
+                subprocess.Popen(cmds[name], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            )
+            while monitor.state(name) != "alive":
                 time.sleep(0.05)
-        procs.append(
-            subprocess.Popen([*base, "robot", *common, "--task", TASK],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        )  # fmt: skip
-        while monitor.state("robot/0") != "alive":
-            time.sleep(0.05)
-        out = subprocess.run(
-            [*base, "actor", *common, "--spec", str(spec_path)],
-            capture_output=True, text=True, check=True,
-        )  # fmt: skip
+        out = subprocess.run(cmds["actor/0"], capture_output=True, text=True, check=True)
         report = json.loads(out.stdout[out.stdout.index("{") :])
         time.sleep(0.6)  # one more robot heartbeat, with its counters
         hb = monitor.heartbeat("robot/0")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -29,7 +28,7 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
     from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, open_router
     from robot_io.messages import Observation, TeleopCommand, encode
     from robot_io.tasks import get_task
-    from service.runner import JobSpec
+    from service.runner import JobSpec, role_commands
 
     job = f"tl{pacing}{int(time.time()) % 10**6}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -39,15 +38,13 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
     pub_w = Publisher(router, keys, get_task("lift"))
     cfg = ActorConfig(steps=10**9, eval_episodes=0, final_eval_episodes=0, eval_at_start=False)
     spec_path = workdir / f"{job}.json"
-    JobSpec(job=job, train=TrainConfig(), actor=cfg, pacing=pacing).save(spec_path)
-    base = [sys.executable, "-m", "service.cli"]
-    common = ["--job", job, "--connect", endpoint]
+    js = JobSpec(job=job, train=TrainConfig(), actor=cfg, pacing=pacing)
+    js.save(spec_path)
+    cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
     procs = [
-        subprocess.Popen([*base, "robot", *common, "--pacing", pacing],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-        subprocess.Popen([*base, "actor", *common, "--spec", str(spec_path)],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-    ]  # fmt: skip
+        subprocess.Popen(cmds[name], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        for name in ("robot/0", "actor/0")
+    ]
     obs_in = Inbox(router, keys.obs(0), Observation)
     tele = router.declare_publisher(keys.teleop(0))
     lat: list[float] = []

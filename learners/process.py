@@ -141,8 +141,11 @@ class Learner:
         self.resumed_from = path
 
     # -- link ---------------------------------------------------------------------------
-    def publish(self) -> None:
-        self.version += 1
+    def publish(self, new_version: bool = True) -> None:
+        """Send the weights; ``new_version=False`` resends them under the current version
+        (after a resume, so actors see the version the checkpoint had)."""
+        if new_version:
+            self.version += 1
         self._seq += 1
         msg = PolicyWeights(
             seq=self._seq,
@@ -171,11 +174,6 @@ class Learner:
             else:
                 q.reply_err(b"no weights yet: the learner is pre-training")
             q.drop()
-
-    def republish(self) -> None:
-        """Send the current weights under the current version (after a resume)."""
-        self.version -= 1
-        self.publish()
 
     def metrics(self, row: str, **values) -> None:
         self._seq += 1
@@ -238,10 +236,7 @@ class Learner:
         cfg = self.cfg
         if not self.pretrained:
             self.pretrain()
-        if self.version == 0:
-            self.publish()
-        else:
-            self.republish()
+        self.publish(new_version=self.version == 0)  # a resumed learner keeps its version
         self.presence.beat("running")
         t_up = 0.0
         while not stop.is_set():

@@ -23,16 +23,14 @@ import numpy as np
 import torch
 import zenoh
 
-from robot_io.link import Inbox, Keys, Presence
+from robot_io.link import Inbox, Keys, Presence, decode_counted
 from robot_io.messages import (
     ActionCommand,
-    DecodeError,
     Metrics,
     Observation,
     PolicyWeights,
     ResetRequest,
     TransitionBatch,
-    decode,
     encode,
     floats,
 )
@@ -92,10 +90,8 @@ class RobotClient:
             ):
                 if reply.ok is None:
                     raise RobotUnavailable(f"reset refused: {reply.err.payload.to_string()}")
-                try:
-                    obs = decode(Observation, reply.ok.payload.to_bytes())
-                except DecodeError:
-                    self.counters["dropped"] += 1
+                obs, _ = decode_counted(Observation, reply.ok.payload.to_bytes(), self.counters)
+                if obs is None:
                     continue
                 if obs.episode == episode and obs.step == 0:
                     self.obs_in.drain()  # the published copy of this reply, and older ones
@@ -155,7 +151,6 @@ class PolicySlot:
         self.counters = counters
         self._lock = threading.Lock()
         self._latest: PolicyWeights | None = None
-        self._arrived: float = 0.0
         self.session, self.key = session, keys.policy
         self._sub = session.declare_subscriber(keys.policy, self._on_sample)
 
@@ -169,15 +164,12 @@ class PolicySlot:
         self.offer(sample.payload.to_bytes())
 
     def offer(self, payload: bytes) -> None:
-        try:
-            msg = decode(PolicyWeights, payload)
-        except DecodeError:
-            self.counters["dropped"] += 1
-            self.counters["dropped.policy_weights"] += 1
+        msg, _ = decode_counted(PolicyWeights, payload, self.counters)
+        if msg is None:
             return
         with self._lock:
             if self._latest is None or msg.version > self._latest.version:
-                self._latest, self._arrived = msg, time.time()
+                self._latest = msg
             else:
                 self.counters["policy_superseded"] += 1
 
@@ -244,7 +236,6 @@ class Actor:
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
         self._batch: list[tuple] = []
         self._seq = Counter()
-        self.evals: list[dict] = []
 
     # -- plumbing -----------------------------------------------------------------------
     def _next_seq(self, what: str) -> int:
@@ -413,7 +404,6 @@ class Actor:
             "episodes": episodes,
             "policy_version": self.version,
         }
-        self.evals.append({"step": self.train_steps, **res})
         self.publish_metrics("eval", self.train_steps, **res)
         self.presence.beat("running")
         return res

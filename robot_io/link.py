@@ -109,6 +109,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def decode_counted[T: Message](
+    cls: type[T], payload: bytes, counters: Counter
+) -> tuple[T | None, str | None]:
+    """Decode a ``cls`` message, or count it as dropped (``dropped``, ``dropped.<kind>``) and
+    return the reason: what every receiver on the link does with a bad payload."""
+    try:
+        return decode(cls, payload), None
+    except DecodeError as e:
+        counters["dropped"] += 1
+        counters[f"dropped.{cls.kind}"] += 1
+        return None, str(e)
+
+
 class Inbox[M: Message]:
     """A subscriber that decodes ``cls`` messages into a queue; malformed ones are dropped
     and counted in ``counters`` (``dropped``, ``dropped.<reason class>``)."""
@@ -119,27 +132,21 @@ class Inbox[M: Message]:
         key: str,
         cls: type[M],
         counters: Counter | None = None,
-        maxsize: int = 0,
     ):
         self.cls = cls
         self.key = key
-        self.q: queue.Queue[M] = queue.Queue(maxsize)
+        self.q: queue.Queue[M] = queue.Queue()
         self.counters = counters if counters is not None else Counter()
-        self.last_error: str | None = None
         self._sub = session.declare_subscriber(key, self._on_sample)
 
+    def _item(self, msg: M):
+        """What is queued for a decoded message (subclasses add context, e.g. a time)."""
+        return msg
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode(self.cls, sample.payload.to_bytes())
-        except DecodeError as e:
-            self.counters["dropped"] += 1
-            self.counters[f"dropped.{self.cls.kind}"] += 1
-            self.last_error = str(e)
-            return
-        try:
-            self.q.put_nowait(msg)
-        except queue.Full:  # only bounded inboxes (latest-wins policy channels) overflow
-            self.counters[f"overflow.{self.cls.kind}"] += 1
+        msg, _ = decode_counted(self.cls, sample.payload.to_bytes(), self.counters)
+        if msg is not None:
+            self.q.put(self._item(msg))
 
     def get(self, timeout: float | None = None) -> M | None:
         try:
@@ -234,8 +241,7 @@ class LivenessMonitor:
         self.peers: dict[str, PeerStatus] = {}
         self.counters: Counter = Counter()
         self._lock = threading.Lock()
-        prefix = keys.alive("", 0).split("/alive/")[0] + "/alive/"
-        self._prefix = prefix
+        self._prefix = f"{keys.root}/alive/"
         self._live = session.liveliness().declare_subscriber(
             f"{keys.root}/alive/**", self._on_token, history=True
         )
@@ -292,7 +298,6 @@ class LivenessMonitor:
             return "alive"
 
     def status(self) -> dict[str, str]:
-        self.poll()
         return {name: self.state(name) for name in list(self.peers)}
 
     def heartbeat(self, name: str) -> Heartbeat | None:

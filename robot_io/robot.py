@@ -24,13 +24,11 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from robot_io.link import Keys, Presence
+from robot_io.link import Keys, Presence, decode_counted
 from robot_io.messages import (
     ActionCommand,
-    DecodeError,
     Observation,
     ResetRequest,
-    decode,
     encode,
     floats,
 )
@@ -85,13 +83,11 @@ class RobotServer:
         return payload
 
     def _reset(self, query: zenoh.Query) -> None:
-        try:
-            payload = query.payload
-            req = decode(ResetRequest, payload.to_bytes() if payload is not None else b"")
-        except DecodeError as e:
-            self.counters["dropped"] += 1
-            self.counters["dropped.reset_request"] += 1
-            query.reply_err(str(e).encode())
+        payload = query.payload
+        raw = payload.to_bytes() if payload is not None else b""
+        req, err = decode_counted(ResetRequest, raw, self.counters)
+        if req is None:
+            query.reply_err(err.encode())
             query.drop()
             return
         obs = self.env.reset(seed=req.seed)
@@ -107,11 +103,8 @@ class RobotServer:
         query.drop()
 
     def _command(self, raw: bytes) -> ActionCommand | None:
-        try:
-            cmd = decode(ActionCommand, raw)
-        except DecodeError:
-            self.counters["dropped"] += 1
-            self.counters["dropped.action_command"] += 1
+        cmd, _ = decode_counted(ActionCommand, raw, self.counters)
+        if cmd is None:
             return None
         a = np.asarray(cmd.action, dtype=np.float32)
         if a.shape != (self.spec.action_dim,) or not np.isfinite(a).all():

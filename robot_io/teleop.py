@@ -23,23 +23,15 @@ import numpy as np
 import zenoh
 
 from robot_io.link import Inbox, Keys
-from robot_io.messages import DecodeError, TeleopCommand, TeleopStatus, decode, encode
+from robot_io.messages import TeleopCommand, TeleopStatus, encode
 
 
 class _ArrivalInbox(Inbox):
     """An inbox whose queue holds ``(arrival time, command)``: a command that waited in the
     queue (the actor was busy, e.g. resetting) must not count as fresh when it is read."""
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        arrived = time.monotonic()
-        try:
-            msg = decode(self.cls, sample.payload.to_bytes())
-        except DecodeError as e:
-            self.counters["dropped"] += 1
-            self.counters[f"dropped.{self.cls.kind}"] += 1
-            self.last_error = str(e)
-            return
-        self.q.put((arrived, msg))
+    def _item(self, msg: TeleopCommand) -> tuple[float, TeleopCommand]:
+        return time.monotonic(), msg
 
 
 class TeleopArbiter:

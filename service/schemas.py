@@ -9,6 +9,12 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from robot_io.tasks import TASKS
 
 
+def _registered_task(v: str) -> str:
+    if v not in TASKS:
+        raise ValueError(f"unknown task {v!r}; registered: {sorted(TASKS)}")
+    return v
+
+
 class EvalSchedule(BaseModel):
     model_config = ConfigDict(extra="forbid")
     every: int = Field(2_500, ge=0, description="Env steps between evaluations (0: none).")
@@ -71,12 +77,7 @@ class JobSpecIn(BaseModel):
     pacing: Literal["lockstep", "realtime"] = "lockstep"
     reward: Literal["sparse", "dense"] = "sparse"
 
-    @field_validator("task")
-    @classmethod
-    def _known_task(cls, v: str) -> str:
-        if v not in TASKS:
-            raise ValueError(f"unknown task {v!r}; registered: {sorted(TASKS)}")
-        return v
+    _known_task = field_validator("task")(_registered_task)
 
 
 class JobOut(BaseModel):
@@ -105,12 +106,7 @@ class DatasetIn(BaseModel):
     task: str
     name: str | None = None
 
-    @field_validator("task")
-    @classmethod
-    def _known_task(cls, v: str) -> str:
-        if v not in TASKS:
-            raise ValueError(f"unknown task {v!r}; registered: {sorted(TASKS)}")
-        return v
+    _known_task = field_validator("task")(_registered_task)
 
 
 class DatasetOut(BaseModel):

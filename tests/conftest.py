@@ -28,3 +28,32 @@ def lift_demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos") / "lift"
     record_demos("lift", 4, root, noise=0.05, seed=0)
     return root
+
+
+@pytest.fixture()
+def router():
+    """A zenoh router session on a free loopback port: ``(endpoint, session)``."""
+    from robot_io.link import free_port, open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_router(endpoint)
+    yield endpoint, session
+    session.close()
+
+
+@pytest.fixture()
+def link(router):
+    """A factory of client sessions connected to :func:`router`, all closed afterwards."""
+    from robot_io.link import open_session
+
+    endpoint, _ = router
+    sessions = []
+
+    def session():
+        s = open_session(endpoint)
+        sessions.append(s)
+        return s
+
+    yield session
+    for s in sessions:
+        s.close()

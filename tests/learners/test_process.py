@@ -6,32 +6,14 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from zenoh import CongestionControl
 
 from learners.process import Learner
 from learners.sac import SACConfig
 from learners.trainer import TrainConfig
 from robot_io.actor import load_policy
-from robot_io.link import Inbox, Keys, free_port, open_router, open_session
+from robot_io.link import Inbox, Keys
 from robot_io.messages import PolicyWeights, TransitionBatch, encode, floats
-
-
-@pytest.fixture()
-def link():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router(endpoint)
-    sessions = []
-
-    def session():
-        s = open_session(endpoint)
-        sessions.append(s)
-        return s
-
-    yield session
-    for s in sessions:
-        s.close()
-    router.close()
 
 
 def cfg(demos):

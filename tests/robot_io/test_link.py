@@ -14,17 +14,9 @@ import numpy as np
 import pytest
 
 from robot_io.actor import RobotClient
-from robot_io.link import Keys, LivenessMonitor, free_port, open_router, open_session
+from robot_io.link import Keys, LivenessMonitor, open_session
 from robot_io.robot import RobotServer
 from robot_io.tasks import make_env
-
-
-@pytest.fixture()
-def router():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(endpoint)
-    yield endpoint, session
-    session.close()
 
 
 @pytest.fixture()

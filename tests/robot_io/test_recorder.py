@@ -17,17 +17,9 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from robot_io.link import Keys, LivenessMonitor, free_port, open_router, open_session
+from robot_io.link import Keys, LivenessMonitor, open_session
 from robot_io.messages import Observation, decode, encode, floats
 from robot_io.recorder import Recorder
-
-
-@pytest.fixture()
-def router():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(endpoint)
-    yield endpoint, session
-    session.close()
 
 
 def read_truncated(path: Path) -> tuple[list[Observation], dict]:

@@ -8,33 +8,15 @@ import time
 from collections import Counter
 
 import numpy as np
-import pytest
 
 from robot_io.actor import Actor, ActorConfig
-from robot_io.link import Inbox, Keys, free_port, open_router, open_session
+from robot_io.link import Inbox, Keys
 from robot_io.messages import TeleopCommand, TeleopStatus, TransitionBatch, encode
 from robot_io.robot import RobotServer
 from robot_io.tasks import make_env
 from robot_io.teleop import TeleopArbiter
 
 UP = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0, -1.0]
-
-
-@pytest.fixture()
-def link():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router(endpoint)
-    sessions = []
-
-    def session():
-        s = open_session(endpoint)
-        sessions.append(s)
-        return s
-
-    yield session
-    for s in sessions:
-        s.close()
-    router.close()
 
 
 def settle(arb, until, timeout=5.0):
