@@ -1,0 +1,79 @@
+"""Bare zenoh round trip through a router, Python to Python (the floor under the link's
+per-step cost): an echo process and this one, both clients of a router session opened here,
+1.5 KB payloads, BLOCK congestion control. Compares Python callbacks feeding a queue (what
+``robot_io.link.Inbox`` does) with zenoh's ``FifoChannel`` handler read by ``recv()``.
+
+    .venv/bin/python -m benchmarks.zenoh_pingpong [--n 3000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import queue
+import time
+
+import numpy as np
+import zenoh
+
+from robot_io.link import free_port, open_router, open_session
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def _subscriber(session, key: str, mode: str):
+    if mode == "channel":
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
+        return sub, lambda: sub.recv().payload.to_bytes()
+    q: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
+    return sub, lambda: q.get(timeout=5)
+
+
+def _echo(endpoint: str, mode: str) -> None:
+    s = open_session(endpoint)
+    pub = s.declare_publisher("pp/b", congestion_control=BLOCK)
+    _sub, get = _subscriber(s, "pp/a", mode)
+    while (m := get()) != b"stop":
+        pub.put(m)
+    s.close()
+
+
+def round_trip(mode: str, n: int) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    p = mp.get_context("spawn").Process(target=_echo, args=(endpoint, mode))
+    p.start()
+    s = open_session(endpoint)
+    pub = s.declare_publisher("pp/a", congestion_control=BLOCK)
+    _sub, get = _subscriber(s, "pp/b", mode)
+    time.sleep(2.0)  # the echo process is up and subscribed
+    payload, rtts = b"x" * 1500, []
+    for _ in range(n):
+        t = time.perf_counter()
+        pub.put(payload)
+        get()
+        rtts.append(time.perf_counter() - t)
+    pub.put(b"stop")
+    p.join(30)
+    s.close()
+    router.close()
+    a = np.asarray(rtts[100:]) * 1e3  # after warm-up
+    return {
+        k: float(np.percentile(a, q)) for k, q in (("p50_ms", 50), ("p90_ms", 90), ("p99_ms", 99))
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=3000)
+    args = ap.parse_args()
+    for mode in ("callback", "channel"):
+        r = round_trip(mode, args.n)
+        print(
+            f"{mode:8s} round trip: p50 {r['p50_ms']:.3f} ms, p90 {r['p90_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms"
+        )
+
+
+if __name__ == "__main__":
+    main()
