@@ -9,7 +9,7 @@ STEPS   ?= 30000
 DEMOS   ?= data/demos/lift
 RUN     ?= runs/lift-$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: setup demo run train test lint format bench clean
+.PHONY: setup browser demo run train test lint format bench clean
 
 $(UV):
 	python3 -m venv .tools
@@ -43,7 +43,11 @@ format: setup
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: lint
+# Debian's chromium for the browser teleop test (installed only when missing).
+browser:
+	@.ci/install-chromium
+
+test: lint browser
 	$(BIN)/pytest
 
 bench: setup

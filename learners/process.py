@@ -209,6 +209,7 @@ class Learner:
             m = inter > 0
             self.offline.extend(obs[m], act[m], rew[m], nxt[m], done[m], inter[m])
             self.counters["interventions"] += int(m.sum())
+            self.counters["offline_size"] = len(self.offline)
         self.transitions += n
         self.counters["transitions"] = self.transitions
 

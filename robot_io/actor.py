@@ -306,6 +306,8 @@ class Actor:
         while True:
             self.presence.beat()
             events = self.teleop.poll(episode, o.step)
+            if train and not self.realtime:  # a human in the loop: wait for its answer
+                events += self.teleop.wait_answer(episode, o.step)
             human = self.teleop.human_action() if train else None
             if train:
                 self.maybe_swap()

@@ -47,6 +47,9 @@ class Keys:
     def reset(self, i: int = 0) -> str:
         return f"{self.root}/robot/{i}/reset"
 
+    def camera(self, i: int = 0) -> str:
+        return f"{self.root}/robot/{i}/camera"
+
     def teleop(self, i: int = 0) -> str:
         return f"{self.root}/teleop/{i}"
 

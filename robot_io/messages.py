@@ -160,6 +160,10 @@ class TeleopCommand(Message):
     """Episode label (overrides the task's success flag) or reset/re-record."""
     takeover: bool = False
     """Take control from another client that still holds it."""
+    obs_episode: int | None = None
+    obs_step: int | None = None
+    """The observation this command answers (a simulated human sets them): with lockstep
+    pacing the actor then waits for the answer to the current step while intervening."""
 
 
 class TeleopStatus(Message):
@@ -199,6 +203,24 @@ class Heartbeat(Message):
     counters: dict[str, int] = Field(default_factory=dict)
 
 
+class CameraImage(Message):
+    """robot -> anyone watching: a low-rate camera frame (``camera_hz``). Its fields are those
+    of Foxglove's ``foxglove.CompressedImage`` (``data`` is base64 in JSON), so Foxglove's
+    Image panel shows the MCAP channel as it is."""
+
+    kind: ClassVar[str] = "camera_image"
+    schema_name: ClassVar[str] = "foxglove.CompressedImage"
+    robot: int = 0
+    episode: int = -1
+    step: int = 0
+    timestamp: dict[str, int]
+    """``{"sec": ..., "nsec": ...}`` of the render."""
+    frame_id: str
+    format: str = "png"
+    data: str
+    """The encoded image, base64."""
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     Observation,
     ActionCommand,
@@ -210,6 +232,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     TeleopStatus,
     Metrics,
     Heartbeat,
+    CameraImage,
 )
 BY_KIND: dict[str, type[Message]] = {t.kind: t for t in MESSAGE_TYPES}
 
@@ -248,10 +271,14 @@ def _peek_version(payload) -> int | None:
     return v if isinstance(v, int) else None
 
 
+def schema_name(cls: type[Message]) -> str:
+    return getattr(cls, "schema_name", None) or f"hilserve.{cls.__name__}"
+
+
 def json_schema(cls: type[Message]) -> bytes:
     """The JSON Schema stored with each MCAP channel of this message type."""
     schema = cls.model_json_schema()
-    schema["title"] = f"hilserve.{cls.__name__}"
+    schema["title"] = schema_name(cls)
     return json.dumps(schema).encode()
 
 

@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from robot_io.link import Keys, Presence
 from robot_io.messages import (
     ActionCommand,
+    CameraImage,
     DecodeError,
     Heartbeat,
     Message,
@@ -44,11 +45,13 @@ from robot_io.messages import (
     decode,
     encode,
     json_schema,
+    schema_name,
 )
 
 _PATTERNS: list[tuple[re.Pattern, type[Message]]] = [
     (re.compile(r"^hil/[^/]+/robot/\d+/obs$"), Observation),
     (re.compile(r"^hil/[^/]+/robot/\d+/cmd$"), ActionCommand),
+    (re.compile(r"^hil/[^/]+/robot/\d+/camera$"), CameraImage),
     (re.compile(r"^hil/[^/]+/teleop/\d+$"), TeleopCommand),
     (re.compile(r"^hil/[^/]+/teleop/\d+/status$"), TeleopStatus),
     (re.compile(r"^hil/[^/]+/transitions$"), TransitionBatch),
@@ -117,7 +120,7 @@ class McapSink:
         schema_id = 0
         if cls is not None:
             schema_id = self._schemas.get(cls) or self._writer.register_schema(
-                name=f"hilserve.{cls.__name__}", encoding="jsonschema", data=json_schema(cls)
+                name=schema_name(cls), encoding="jsonschema", data=json_schema(cls)
             )
             self._schemas[cls] = schema_id
         ch = self._writer.register_channel(

@@ -27,6 +27,7 @@ import zenoh
 from robot_io.link import Keys, Presence, decode_counted
 from robot_io.messages import (
     ActionCommand,
+    CameraImage,
     Observation,
     ResetRequest,
     encode,
@@ -46,7 +47,12 @@ class RobotServer:
         index: int = 0,
         pacing: Pacing = "lockstep",
         counters: Counter | None = None,
+        camera_hz: float = 0.0,
+        camera: str = "agentview",
     ):
+        """``camera_hz`` > 0: publish a PNG frame from ``camera`` on ``robot/<i>/camera`` at
+        most this often (the env needs ``offscreen``; a 128x128 software-EGL render costs
+        tens of ms here, so it is off by default)."""
         if pacing not in ("lockstep", "realtime"):
             raise ValueError(f"pacing must be lockstep or realtime, not {pacing!r}")
         self.env, self.index, self.pacing = env, index, pacing
@@ -72,6 +78,9 @@ class RobotServer:
             keys.reset(index), lambda q: self.events.put(("reset", q))
         )
         self.presence = Presence(session, keys, "robot", index, counters=self.counters)
+        self.camera_hz, self.camera = camera_hz, camera
+        self._last_frame = 0.0
+        self._cam_pub = session.declare_publisher(keys.camera(index)) if camera_hz > 0 else None
 
     # -- message handling ---------------------------------------------------------------
     def _publish(self, msg: Observation) -> bytes:
@@ -129,6 +138,7 @@ class RobotServer:
         self.counters["env_step_us"] += int((time.perf_counter() - t) * 1e6)
         self.done = bool(r.terminated or r.truncated)
         self.counters["steps"] += 1
+        self._maybe_frame()
         self._publish(
             Observation(
                 robot=self.index,
@@ -146,6 +156,29 @@ class RobotServer:
                 missed_deadlines=self.counters["missed_deadlines"],
             )
         )
+
+    def _maybe_frame(self) -> None:
+        if self._cam_pub is None or time.monotonic() - self._last_frame < 1.0 / self.camera_hz:
+            return
+        import base64
+        import io
+
+        from PIL import Image
+
+        t = time.perf_counter()
+        buf = io.BytesIO()
+        Image.fromarray(self.env.snapshot(self.camera)).save(buf, format="PNG")
+        ns = time.time_ns()
+        self._seq += 1
+        msg = CameraImage(
+            seq=self._seq, robot=self.index, episode=self.episode or 0, step=self.env.t,
+            timestamp={"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+            frame_id=self.camera, data=base64.b64encode(buf.getvalue()).decode(),
+        )  # fmt: skip
+        self._cam_pub.put(encode(msg))
+        self._last_frame = time.monotonic()
+        self.counters["frames"] += 1
+        self.counters["frame_us"] += int((time.perf_counter() - t) * 1e6)
 
     def _handle(self, kind: str, item) -> bool:
         """Returns True when a lockstep step should run."""
@@ -195,6 +228,8 @@ class RobotServer:
         self._sub.undeclare()
         self._qbl.undeclare()
         self._pub.undeclare()
+        if self._cam_pub is not None:
+            self._cam_pub.undeclare()
 
 
 def install_stop_handlers() -> threading.Event:
@@ -216,13 +251,18 @@ def main(
     index: int = 0,
     pacing: Pacing = "lockstep",
     reward: str = "sparse",
+    camera_hz: float = 0.0,
 ) -> None:
+    import os
+
     from robot_io.link import open_session
 
+    if camera_hz > 0:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: no X server
     stop = install_stop_handlers()
-    env = make_env(task, reward=reward, terminate_on_success=True)
+    env = make_env(task, reward=reward, terminate_on_success=True, offscreen=camera_hz > 0)
     session = open_session(connect)
-    server = RobotServer(session, Keys(job), env, index=index, pacing=pacing)
+    server = RobotServer(session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz)
     try:
         server.run(stop)
     finally:

@@ -243,6 +243,8 @@ class TaskEnv:
         hard_reset: rebuild the MuJoCo model at every reset (robosuite's default). Off by
             default: it costs ~200-270 ms per reset here and changes nothing for state obs.
         cameras: camera names to render (off by default: ~20x slower on this CPU).
+        offscreen: create robosuite's offscreen renderer without camera observations, for
+            :meth:`render` (the robot's low-rate camera frames).
         model_seed: seed of NumPy's global RNG while robosuite builds the model. robosuite
             draws model properties at build time (Lift's cube edge, 2.0-2.2 cm), so without
             it two processes simulate different cubes and a seeded episode differs between
@@ -258,6 +260,7 @@ class TaskEnv:
         cameras: tuple[str, ...] = (),
         camera_size: int = 128,
         model_seed: int | None = 0,
+        offscreen: bool = False,
     ):
         suite = import_robosuite()
         self.spec = spec
@@ -268,7 +271,7 @@ class TaskEnv:
         if model_seed is not None:
             np.random.seed(model_seed)
         try:
-            self.env = self._make(suite, spec, cameras, camera_size, hard_reset)
+            self.env = self._make(suite, spec, cameras, camera_size, hard_reset, offscreen)
         finally:
             np.random.set_state(rng_state)
         low, _ = self.env.action_spec
@@ -280,12 +283,12 @@ class TaskEnv:
         self._raw: dict[str, Any] = {}
 
     @staticmethod
-    def _make(suite, spec, cameras, camera_size, hard_reset):
+    def _make(suite, spec, cameras, camera_size, hard_reset, offscreen=False):
         return suite.make(
             spec.env_name,
             robots=spec.robot,
             has_renderer=False,
-            has_offscreen_renderer=bool(cameras),
+            has_offscreen_renderer=bool(cameras) or offscreen,
             use_camera_obs=bool(cameras),
             camera_names=list(cameras) or "agentview",
             camera_heights=camera_size,
@@ -312,6 +315,12 @@ class TaskEnv:
                 )
             parts.append(v)
         return np.concatenate(parts)
+
+    def snapshot(self, camera: str = "agentview", size: int = 128) -> np.ndarray:
+        """Render an RGB frame (rows top to bottom) from ``camera`` now; needs ``offscreen``
+        or cameras."""
+        img = self.env.sim.render(width=size, height=size, camera_name=camera)
+        return np.ascontiguousarray(img[::-1])
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start an episode. The same seed gives the same initial state.

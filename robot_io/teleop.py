@@ -60,6 +60,7 @@ class TeleopArbiter:
         self._last_status = 0.0
         self._seq = 0
         self.episode, self.step = -1, 0
+        self.answered: tuple[int, int] | None = None  # (episode, step) of the last answer
 
     def _status(self, refused: str | None = None, client: str | None = None) -> None:
         self._seq += 1
@@ -99,6 +100,8 @@ class TeleopArbiter:
                 self.counters["dropped"] += 1
                 self.counters["dropped.bad_teleop_action"] += 1
                 continue
+            if cmd.obs_step is not None:
+                self.answered = (cmd.obs_episode, cmd.obs_step)
             if cmd.intervene:
                 if not self.intervening:
                     self.counters["teleop.takeovers"] += 1
@@ -116,6 +119,20 @@ class TeleopArbiter:
             self.controller, changed = None, True
         if changed or now - self._last_status >= self.status_every_s:
             self._status()
+        return events
+
+    def wait_answer(self, episode: int, step: int) -> list[str]:
+        """Lockstep: while a client that answers observations intervenes, wait (at most the
+        hold timeout, after which control returns to the policy) for its answer to
+        ``(episode, step)``. Returns the episode events that arrived meanwhile."""
+        events: list[str] = []
+        t0 = time.monotonic()
+        while self.intervening and self.answered is not None and self.answered != (episode, step):
+            if time.monotonic() - t0 > self.hold_timeout_s:
+                self.counters["teleop.answer_timeouts"] += 1
+                break
+            time.sleep(0.0002)
+            events += self.poll(episode, step)
         return events
 
     def human_action(self) -> np.ndarray | None:

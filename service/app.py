@@ -11,7 +11,7 @@ from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service.routers import datasets, health, jobs
+from service.routers import datasets, health, jobs, teleop
 from service.settings import Settings
 from service.store import open_store
 from service.supervisor import Supervisor
@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.close()
 
     app = FastAPI(
-        title="hilserve", version="0.1.0", lifespan=lifespan, dependencies=[Depends(_auth)],
+        title="hilserve", version="0.1.0", lifespan=lifespan,
         description="Human-in-the-loop RL jobs: robot, actor, learner and recorder over zenoh.",
     )  # fmt: skip
 
@@ -63,5 +63,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return await call_next(request)
 
     for r in (jobs.router, datasets.router, health.router):
-        app.include_router(r)
+        app.include_router(r, dependencies=[Depends(_auth)])
+    app.include_router(teleop.router)  # page + WebSocket: bearer header or ?token=
     return app

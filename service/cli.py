@@ -199,13 +199,16 @@ def robot(
     index: Annotated[int, typer.Option(min=0, help="Robot index i in robot/<i>/...")] = 0,
     pacing: Annotated[str, typer.Option(help="lockstep or realtime.")] = "lockstep",
     reward: Annotated[str, typer.Option(help="sparse or dense.")] = "sparse",
+    camera_hz: Annotated[
+        float, typer.Option(min=0, help="Publish camera frames this often (0: off).")
+    ] = 0.0,
 ) -> None:
     """Serve a simulated robot on the link (observations, commands, reset queries)."""
     from robot_io.robot import main
 
     _check_task(task)
     _check_pacing(pacing)
-    main(task, job, connect, index=index, pacing=pacing, reward=reward)
+    main(task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz)
 
 
 @app.command()
@@ -222,6 +225,28 @@ def actor(
     js = JobSpec.load(spec)
     out = main(job, connect, js.actor, index=index, realtime=js.pacing == "realtime")
     console.print_json(json.dumps(out, default=str))
+
+
+@app.command()
+def human(
+    job: Annotated[str, typer.Option(help="Job id.")],
+    spec: Annotated[Path | None, typer.Option(help="job.json (its task and `human`).")] = None,
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    task: Annotated[str, typer.Option(help="Task, when no --spec is given.")] = "lift",
+    robot: Annotated[int, typer.Option(min=0, help="Robot index to supervise.")] = 0,
+) -> None:
+    """A simulated human: takes over robot <robot> with the scripted expert when the policy
+    makes no progress or nears the workspace limits (the teleop protocol)."""
+    from robot_io.human import HumanConfig, main
+    from service.runner import JobSpec
+
+    if spec is not None:
+        js = JobSpec.load(spec)
+        task, cfg = js.train.task, js.human
+    else:
+        _check_task(task)
+        cfg = HumanConfig()
+    main(job, connect, task, cfg, robot=robot)
 
 
 @app.command()
@@ -277,10 +302,15 @@ def run(
     final_eval_episodes: Annotated[int, typer.Option(min=0)] = 50,
     reward: Annotated[str, typer.Option(help="sparse or dense.")] = "sparse",
     pacing: Annotated[str, typer.Option(help="lockstep or realtime.")] = "lockstep",
+    interventions: Annotated[
+        str, typer.Option(help="none, or scripted: a simulated human supervises the robot.")
+    ] = "none",
     port: Annotated[int | None, typer.Option(help="Router port (default: a free one).")] = None,
     config: Annotated[
         Path | None,
-        typer.Option(help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}.'),
+        typer.Option(
+            help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}.'
+        ),
     ] = None,
     resume: Annotated[
         bool, typer.Option(help="Continue the job in --out from its last checkpoint.")
@@ -290,11 +320,14 @@ def run(
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
+    from robot_io.human import HumanConfig
     from robot_io.safety import SafetyConfig
     from service.runner import JobSpec, new_job_id
 
     _check_task(task)
     _check_pacing(pacing)
+    if interventions not in ("none", "scripted"):
+        _fail(f"--interventions must be none or scripted, not {interventions!r}")
     for d in demos or []:
         if not d.exists():
             _fail(f"--demos {d}: no such directory")
@@ -308,6 +341,7 @@ def run(
         _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     overrides = json.loads(config.read_text()) if config else {}
     actor_over = overrides.pop("actor", {})
+    human_cfg = HumanConfig(**overrides.pop("human", {}))
     extra = {k: overrides.pop(k) for k in ("publish_every", "flush_every_s") if k in overrides}
     train_cfg = TrainConfig(
         task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,
@@ -322,8 +356,9 @@ def run(
         safety=safety, **actor_over,
     )  # fmt: skip
     spec = JobSpec(
-        job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing, **extra
-    )
+        job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing,
+        interventions=interventions, human=human_cfg, **extra,
+    )  # fmt: skip
     _run_job(spec, out, port)
 
 

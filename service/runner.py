@@ -27,6 +27,7 @@ from pathlib import Path
 
 from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
 from robot_io.actor import ActorConfig
+from robot_io.human import HumanConfig
 from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, open_router
 from robot_io.messages import Metrics
 from robot_io.safety import SafetyConfig
@@ -43,6 +44,12 @@ class JobSpec:
     num_actors: int = 1
     publish_every: int = 50
     flush_every_s: float = 2.0
+    interventions: str = "none"
+    """"scripted": a simulated human (``robot_io.human``) supervises each robot. A person's
+    teleop client can take over any job, whatever this says."""
+    human: HumanConfig = field(default_factory=HumanConfig)
+    camera_hz: float = 0.0
+    """Camera frames per second from each robot (for the teleop page and the log)."""
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +60,9 @@ class JobSpec:
             "num_actors": self.num_actors,
             "publish_every": self.publish_every,
             "flush_every_s": self.flush_every_s,
+            "interventions": self.interventions,
+            "human": asdict(self.human),
+            "camera_hz": self.camera_hz,
         }
 
     @classmethod
@@ -60,7 +70,9 @@ class JobSpec:
         d = dict(d)
         a = dict(d.pop("actor"))
         a["safety"] = SafetyConfig(**a.get("safety", {}))
-        return cls(train=TrainConfig.from_dict(d.pop("train")), actor=ActorConfig(**a), **d)
+        human = HumanConfig(**d.pop("human", {}))
+        train = TrainConfig.from_dict(d.pop("train"))
+        return cls(train=train, actor=ActorConfig(**a), human=human, **d)
 
     @classmethod
     def load(cls, path: str | Path) -> JobSpec:
@@ -94,7 +106,13 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
         cmds[f"robot/{i}"] = [
             *base, "robot", *common, "--task", spec.train.task, "--index", str(i),
             "--pacing", spec.pacing, "--reward", spec.train.reward,
+            "--camera-hz", str(spec.camera_hz),
         ]  # fmt: skip
+    if spec.interventions == "scripted":
+        for i in range(spec.num_actors):
+            cmds[f"human/{i}"] = [
+                *base, "human", *common, "--spec", str(spec_path), "--robot", str(i)
+            ]  # fmt: skip
     for i in range(spec.num_actors):
         cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
     return cmds
@@ -187,7 +205,7 @@ class JobRunner:
 
     def stop_all(self) -> None:
         order = [n for n in self.procs if n.startswith("actor")]
-        order += [n for n in self.procs if n.startswith("robot")]
+        order += [n for n in self.procs if n.startswith(("human", "robot"))]
         order += ["learner/0", "recorder/0"]
         for name in order:
             if name in self.procs:

@@ -69,8 +69,20 @@ class JobSpecIn(BaseModel):
     )
     steps: int = Field(30_000, ge=1, le=10_000_000, description="Env-step budget per actor.")
     eval: EvalSchedule = Field(default_factory=EvalSchedule)
-    interventions: Literal["none"] = Field(
-        "none", description="Human interventions: 'none' (teleop and 'scripted' come with the interventions stage)."
+    interventions: Literal["none", "scripted"] = Field(
+        "none",
+        description="'scripted': a simulated human (the task's scripted expert) takes over when "
+        "the policy fails. A person's teleop client can take over any job.",
+    )
+    human: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Simulated-human settings (HumanConfig fields: patience, takeover_steps, "
+        "budget, budget_decay, ...); omitted fields keep their defaults.",
+    )
+    camera_hz: float = Field(
+        0.0, ge=0, le=10,
+        description="Camera frames/s from each robot, for the teleop page and the log "
+        "(0: off; rendering costs tens of ms per frame on a CPU).",
     )  # fmt: skip
     num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
     seed: int = Field(0, ge=0)
@@ -78,6 +90,17 @@ class JobSpecIn(BaseModel):
     reward: Literal["sparse", "dense"] = "sparse"
 
     _known_task = field_validator("task")(_registered_task)
+
+    @field_validator("human")
+    @classmethod
+    def _human_fields(cls, v: dict) -> dict:
+        from robot_io.human import HumanConfig
+
+        try:
+            HumanConfig(**v)
+        except TypeError as e:
+            raise ValueError(f"not a HumanConfig: {e}") from None
+        return v
 
 
 class JobOut(BaseModel):

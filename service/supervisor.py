@@ -43,8 +43,12 @@ def spec_to_runner(job_id: str, spec: dict, dataset_paths: list[str]) -> JobSpec
         eval_episodes=ev["episodes"], final_eval_episodes=ev["final_episodes"],
         eval_at_start=ev["episodes"] > 0,
     )  # fmt: skip
+    from robot_io.human import HumanConfig
+
     return JobSpec(job=job_id, train=train, actor=actor, pacing=spec["pacing"],
-                   num_actors=spec["num_actors"])  # fmt: skip
+                   num_actors=spec["num_actors"], interventions=spec["interventions"],
+                   human=HumanConfig(**spec.get("human", {})),
+                   camera_hz=spec.get("camera_hz", 0.0))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:

@@ -12,6 +12,7 @@ from robot_io.messages import (
     MESSAGE_TYPES,
     WIRE_VERSION,
     ActionCommand,
+    CameraImage,
     Heartbeat,
     MalformedMessage,
     Observation,
@@ -80,4 +81,8 @@ def test_every_type_has_a_json_schema_with_header_fields():
         schema = json.loads(json_schema(cls))
         assert schema["type"] == "object"
         assert {"v", "seq", "stamp"} <= set(schema["properties"]), cls
-        assert schema["title"] == f"hilserve.{cls.__name__}"
+        if cls is CameraImage:  # Foxglove's own schema name: its Image panel shows it
+            assert schema["title"] == "foxglove.CompressedImage"
+            assert {"timestamp", "frame_id", "format", "data"} <= set(schema["properties"])
+        else:
+            assert schema["title"] == f"hilserve.{cls.__name__}"

@@ -1,0 +1,228 @@
+"""A simulated human supervisor (``hilserve human``; job spec ``interventions: scripted``).
+
+It speaks the same teleop protocol as a person's client (:mod:`robot_io.teleop_client`): it
+watches robot ``i``'s observations and, during training episodes, takes over with the task's
+scripted expert when the policy is failing, the way a supervisor does in the HIL-SERL paper:
+
+- **no progress**: the episode's best dense reward (robosuite's staged reach/grasp/lift
+  reward, carried by every observation) has not improved by ``progress_eps`` for
+  ``patience`` steps;
+- **leaving the workspace**: the end effector is within ``workspace_margin`` metres of a face
+  of the safety layer's workspace box (it would be clipped there).
+
+A takeover lasts at most ``takeover_steps`` steps (then control goes back to the policy) and
+is paid from a per-episode budget of intervention steps, ``budget * budget_decay**e`` in the
+``e``-th training episode it watched: interventions become rarer as training goes on, and,
+because a policy that makes progress never triggers one, rarer still as the policy improves.
+
+Each command says which observation it answers (``obs_episode``, ``obs_step``); with lockstep
+pacing the actor waits (up to its hold timeout) for the answer to the current step, so the
+human is in the loop exactly like the policy. Evaluation episodes are never touched.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from robot_io.link import Inbox, Keys, Presence
+from robot_io.messages import Metrics, Observation, TeleopCommand, encode
+from robot_io.safety import WORKSPACES
+from robot_io.tasks import EVAL_SEED_BASE, TaskSpec, get_task
+
+
+@dataclass
+class HumanConfig:
+    patience: int = 15
+    """Steps without progress before taking over."""
+    progress_eps: float = 0.01
+    """Improvement of the episode's best dense reward that counts as progress."""
+    workspace_margin: float = 0.02
+    """Take over when the end effector is this close (m) to a face of the workspace box."""
+    takeover_steps: int = 80
+    """Longest takeover; the lift expert finishes from anywhere in about 60 steps."""
+    budget: int = 100
+    """Intervention steps per episode at the start of training."""
+    budget_decay: float = 0.99
+    """Budget factor per training episode (0.99: about a third after 100 episodes)."""
+    min_budget: int = 0
+    noise: float = 0.0
+    """Gaussian noise on the expert's arm actions (a less precise human)."""
+    seed: int = 0
+
+
+class SupervisorLogic:
+    """The decisions, separate from the link: feed observations, get teleop actions."""
+
+    def __init__(self, spec: TaskSpec, cfg: HumanConfig, expert=None):
+        self.spec, self.cfg = spec, cfg
+        self.expert = expert if expert is not None else expert_for(spec, cfg)
+        box = WORKSPACES.get(spec.name, ((-np.inf,) * 3, (np.inf,) * 3))
+        self.low, self.high = np.asarray(box[0]), np.asarray(box[1])
+        self.eef = spec.obs_slices()["robot0_eef_pos"]
+        self.counters: Counter = Counter()
+        self.episodes_seen = 0
+        self.episode: int | None = None
+        self.train = False
+        self.intervening = False
+        self.ep_stats: dict = {}
+
+    def budget(self) -> int:
+        b = self.cfg.budget * self.cfg.budget_decay ** max(self.episodes_seen - 1, 0)
+        return max(round(b), self.cfg.min_budget)
+
+    def _new_episode(self, o: Observation) -> dict | None:
+        done = self.ep_stats if self.episode is not None and self.train else None
+        self.episode = o.episode
+        self.train = o.seed is None or o.seed < EVAL_SEED_BASE
+        if self.train:
+            self.episodes_seen += 1
+        self.best, self.best_step = -np.inf, 0
+        self.intervening, self.took = False, 0
+        self.ep_stats = {
+            "episode": o.episode, "budget": self.budget(), "takeovers": 0, "steps": 0,
+            "no_progress": 0, "workspace": 0,
+        }  # fmt: skip
+        return done
+
+    def _trigger(self, o: Observation, obs: np.ndarray) -> str | None:
+        if o.dense_reward > self.best + self.cfg.progress_eps:
+            self.best, self.best_step = o.dense_reward, o.step
+        if o.success:
+            return None
+        p = obs[self.eef]
+        m = self.cfg.workspace_margin
+        if (p < self.low + m).any() or (p > self.high - m).any():
+            return "workspace"
+        if o.step - self.best_step >= self.cfg.patience:
+            return "no_progress"
+        return None
+
+    def observe(self, o: Observation) -> tuple[np.ndarray | None, bool, dict | None]:
+        """Returns (action, intervene, finished episode's stats or None). ``action`` is None
+        when there is nothing to send (not intervening and nothing to release)."""
+        finished = self._new_episode(o) if o.episode != self.episode else None
+        if not self.train:
+            return None, False, finished
+        if o.terminated or o.truncated:  # let go, so no stale command outlives the episode
+            was, self.intervening = self.intervening, False
+            return (np.zeros(self.spec.action_dim, np.float32) if was else None), False, finished
+        obs = np.asarray(o.obs, dtype=np.float32)
+        why = self._trigger(o, obs)
+        st = self.ep_stats
+        if not self.intervening:
+            if why is None or st["steps"] >= st["budget"]:
+                return None, False, finished
+            self.intervening, self.took = True, 0
+            self.expert.reset()
+            st["takeovers"] += 1
+            st[why] += 1
+            self.counters["takeovers"] += 1
+            self.counters[f"takeovers.{why}"] += 1
+        if self.took >= self.cfg.takeover_steps or st["steps"] >= st["budget"]:
+            self.intervening = False
+            self.best_step = o.step  # the policy gets `patience` steps of its own again
+            return np.zeros(self.spec.action_dim, np.float32), False, finished
+        self.took += 1
+        st["steps"] += 1
+        self.counters["intervention_steps"] += 1
+        return self.expert.act(obs), True, finished
+
+
+def expert_for(spec: TaskSpec, cfg: HumanConfig):
+    from demos.experts import LiftExpert, StackExpert, make_expert
+
+    if spec.name == "lift":
+        return LiftExpert(spec, cfg.noise, cfg.seed)
+    if spec.name == "stack":
+        return StackExpert(spec, cfg.noise, cfg.seed)
+    from robot_io.tasks import make_env  # the expert needs scene constants (the goal bin)
+
+    env = make_env(spec.name)
+    try:
+        return make_expert(env, cfg.noise, cfg.seed)
+    finally:
+        env.close()
+
+
+class SimulatedHuman:
+    """The link side: observations in, teleop commands out, as client ``name``."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        task: str,
+        cfg: HumanConfig,
+        robot: int = 0,
+        name: str = "simulated-human",
+    ):
+        self.spec = get_task(task)
+        self.logic = SupervisorLogic(self.spec, cfg)
+        self.counters = self.logic.counters
+        self.robot, self.name = robot, name
+        self.obs_in = Inbox(session, keys.obs(robot), Observation, self.counters)
+        self.pub = session.declare_publisher(
+            keys.teleop(robot), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.metrics_pub = session.declare_publisher(keys.metrics("human"))
+        self.presence = Presence(session, keys, "human", robot, counters=self.counters)
+        self._seq = 0
+
+    def _send(self, action: np.ndarray, intervene: bool, o: Observation) -> None:
+        self._seq += 1
+        cmd = TeleopCommand(
+            seq=self._seq, robot=self.robot, client=self.name, action=[float(x) for x in action],
+            intervene=intervene, obs_episode=o.episode, obs_step=o.step,
+        )  # fmt: skip
+        self.pub.put(encode(cmd))
+
+    def _report(self, stats: dict) -> None:
+        self._seq += 1
+        msg = Metrics(
+            seq=self._seq, role="human", index=self.robot, row="human",
+            step=self.counters["observations"], values=stats,
+        )  # fmt: skip
+        self.metrics_pub.put(encode(msg))
+
+    def step(self, timeout: float = 0.1) -> None:
+        o = self.obs_in.get(timeout=timeout)
+        self.presence.beat("running")
+        if o is None:
+            return
+        self.counters["observations"] += 1
+        action, intervene, finished = self.logic.observe(o)
+        if finished is not None:
+            self._report(finished)
+        if action is not None:
+            self._send(action, intervene, o)
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            self.step()
+
+    def close(self, state: str = "stopped") -> None:
+        self.presence.close(state)
+        self.obs_in.close()
+        self.pub.undeclare()
+        self.metrics_pub.undeclare()
+
+
+def main(job: str, connect: str, task: str, cfg: HumanConfig, robot: int = 0) -> None:
+    from robot_io.link import open_session
+    from robot_io.robot import install_stop_handlers
+
+    stop = install_stop_handlers()
+    session = open_session(connect)
+    human = SimulatedHuman(session, Keys(job), task, cfg, robot=robot)
+    try:
+        human.run(stop)
+    finally:
+        human.close()
+        session.close()
+        time.sleep(0.05)

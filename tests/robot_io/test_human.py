@@ -1,0 +1,109 @@
+"""The simulated human: its decisions on a real robosuite episode, and a real job where it
+supervises the robot over zenoh (intervention transitions reach both buffers, the MCAP log
+holds its commands and the intervention flags)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections import Counter
+
+import numpy as np
+from mcap.reader import make_reader
+
+from robot_io.human import HumanConfig, SupervisorLogic
+from robot_io.messages import DecodeError, Observation, TeleopCommand, TransitionBatch, decode
+from robot_io.tasks import EVAL_SEED_BASE, make_env
+from service.runner import JobRunner
+from tests.service.test_run import small_spec
+
+
+def rollout(env, logic, seed, episode, policy):
+    """One episode where the logic's answer to observation t is executed at step t."""
+    obs = env.reset(seed=seed)
+    o = Observation(episode=episode, step=0, obs=obs.tolist(), seed=seed)
+    took = []
+    while True:
+        a, intervene, _ = logic.observe(o)
+        took.append(intervene)
+        r = env.step(a if intervene else policy(o))
+        o = Observation(
+            episode=episode, step=o.step + 1, obs=r.obs.tolist(), seed=seed, success=r.success,
+            dense_reward=r.dense_reward, terminated=r.terminated, truncated=r.truncated,
+        )  # fmt: skip
+        if r.terminated or r.truncated:
+            logic.observe(o)
+            return r.success, took
+
+
+def test_takes_over_a_stuck_policy_for_a_bounded_time_and_its_budget_decays():
+    env = make_env("lift")
+    cfg = HumanConfig(patience=10, takeover_steps=10, budget=35, budget_decay=0.5)
+    logic = SupervisorLogic(env.spec, cfg)
+    hold = lambda o: np.zeros(7, np.float32)  # noqa: E731 - a policy that never moves
+    try:
+        _, took = rollout(env, logic, seed=5, episode=0, policy=hold)
+        first = took.index(True)  # the step of the first takeover
+        # patience: the policy gets 10 steps after its last progress (the first step's
+        # reach reward) before the human takes over
+        assert 10 <= first <= 12, took
+        runs = np.diff(np.r_[0, np.asarray(took, int), 0])
+        lengths = np.flatnonzero(runs == -1) - np.flatnonzero(runs == 1)
+        assert lengths.max() <= 10 and sum(took) == 35  # bounded takeovers, budget
+        assert len(lengths) >= 2  # handed back, then taken over again
+        # evaluation episodes are never touched, and do not count for the budget
+        _, took = rollout(env, logic, seed=EVAL_SEED_BASE, episode=10_000_000, policy=hold)
+        assert not any(took)
+        _, took = rollout(env, logic, seed=6, episode=1, policy=hold)
+        assert logic.ep_stats["budget"] == 18 and sum(took) == 18  # 35 * 0.5
+    finally:
+        env.close()
+
+
+def test_the_expert_finishes_what_a_random_policy_cannot():
+    env = make_env("lift")
+    logic = SupervisorLogic(env.spec, HumanConfig())
+    rng = np.random.default_rng(0)
+    rand = lambda o: rng.uniform(-1, 1, 7).astype(np.float32)  # noqa: E731
+    try:
+        wins = [rollout(env, logic, seed=s, episode=s, policy=rand)[0] for s in range(4)]
+    finally:
+        env.close()
+    assert sum(wins) >= 3
+    assert logic.counters["takeovers"] >= 4
+
+
+def test_scripted_interventions_reach_both_buffers_and_the_log(lift_demos, tmp_path):
+    steps = 300
+    spec = small_spec("human", lift_demos, steps)
+    spec.interventions = "scripted"
+    spec.human = HumanConfig(patience=10, budget_decay=1.0)
+    runner = JobRunner(spec, tmp_path / "run", progress=False)
+    result = runner.run()
+    assert result.ok, result.reason
+    summary = result.summary
+    hb = {k: Counter(v["counters"]) for k, v in summary["heartbeats"].items()}
+    learner, actor, human = hb["learner/0"], hb["actor/0"], hb["human/0"]
+    assert human["takeovers"] >= 1
+    n = actor["intervention_steps"]
+    assert n > 0 and learner["interventions"] == n
+    demos = json.loads((lift_demos / "meta" / "info.json").read_text())["total_frames"]
+    assert learner["offline_size"] == demos + n  # interventions went to the demo buffer too
+    assert learner["transitions"] == steps  # ... and (every transition) to the online one
+    assert actor["teleop.answer_timeouts"] == 0  # lockstep: the human answered every step
+
+    # the log: the human's commands, and the flags on the transitions the learner got
+    intervene_cmds, flagged = 0, 0
+    with open(summary["mcap"][0], "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic == "hil/human/teleop/0":
+                intervene_cmds += decode(TeleopCommand, message.data).intervene
+            elif channel.topic == "hil/human/transitions":
+                with contextlib.suppress(DecodeError):
+                    flagged += sum(decode(TransitionBatch, message.data).is_intervention)
+    assert flagged == n
+    assert intervene_cmds >= n
+    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    episodes = [r for r in rows if r["kind"] == "episode"]
+    assert sum(r["interventions"] for r in episodes) == n
+    assert any(r["kind"] == "human" for r in rows)
