@@ -112,10 +112,10 @@ def plot(results: dict[str, list[dict]], out: Path, bin_steps: int) -> Path:
 
 def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
     rows = [
-        "| interventions | seeds | env steps to >= 90% (median; per seed) | final success "
-        "(median) | intervention rate, first / last "
-        f"{bin_steps} steps (median) | human steps (median) | wall per run |",
-        "|---|---|---|---|---|---|---|",
+        "| interventions | seeds | env steps to >= 90% (median; per seed) | mean eval success "
+        "over training (median; per seed) | final success (median) | intervention rate, first"
+        f" / last {bin_steps} steps (median) | human steps (median) | wall per run |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for mode, runs in results.items():
         if not runs:
@@ -130,6 +130,8 @@ def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
             med = f"> {budget:,}" if m == float("inf") else f"{m:,.0f}"
         per_seed = ", ".join("-" if x is None else f"{x:,}" for x in steps)
         final = statistics.median(s["final_eval"]["success_rate"] for s in runs)
+        means = [statistics.mean(e["success_rate"] for e in s["evals"]) for s in runs]
+        mean_txt = f"{statistics.median(means):.0%} ({', '.join(f'{m:.0%}' for m in means)})"
         if mode == "scripted":
             rates = [intervention_rate(s["dir"], bin_steps)[1] for s in runs]
             rate = f"{statistics.median(r[0] for r in rates):.0%} / "
@@ -142,7 +144,7 @@ def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
             rate, human_txt = "-", "0"
         wall = statistics.median(s["wall_s"] for s in runs) / 60
         rows.append(
-            f"| {mode} | {len(runs)} | {med} ({per_seed}) | {final:.0%} | {rate} | "
+            f"| {mode} | {len(runs)} | {med} ({per_seed}) | {mean_txt} | {final:.0%} | {rate} | "
             f"{human_txt} | {wall:.1f} min |"
         )
     return "\n".join(rows)

@@ -25,6 +25,36 @@ REWARD, DONE, SUCCESS = "next.reward", "next.done", "next.success"
 IMAGE_PREFIX = "observation.images."
 
 
+SKIP_EMPTY_IMAGE_EMBEDDING = True
+"""False: lerobot's embedding pass as shipped (the benchmark's baseline)."""
+
+
+def skip_empty_image_embedding() -> None:
+    """Make lerobot skip its image-embedding pass when a dataset has no image features.
+
+    lerobot 0.6.1 runs ``embed_images`` (a per-row ``datasets.map``) on every saved episode,
+    images or not: ~1 ms a frame, 60% of a log export (measured with cProfile). With no
+    ``Image`` feature it changes nothing, so the wrapper returns the dataset as it is and
+    calls the original otherwise. Idempotent; a lerobot without the hook is left alone.
+    """
+    try:
+        import lerobot.datasets.dataset_writer as writer
+    except ImportError:
+        return
+    orig = getattr(writer, "embed_images", None)
+    if orig is None or getattr(orig, "_hilserve", False):
+        return
+
+    def embed_images(dataset):
+        images = any(type(f).__name__ in ("Image", "Video") for f in dataset.features.values())
+        if images or not SKIP_EMPTY_IMAGE_EMBEDDING:
+            return orig(dataset)
+        return dataset
+
+    embed_images._hilserve = True
+    writer.embed_images = embed_images
+
+
 class DatasetMismatchError(ValueError):
     """A dataset does not fit a task spec; the message names the feature."""
 
@@ -129,6 +159,7 @@ def record_demos(
         shutil.rmtree(out)
     env = make_env(spec, reward=reward, terminate_on_success=True, cameras=cameras)
     expert = make_expert(env, noise=noise, seed=seed)
+    skip_empty_image_embedding()
     ds = LeRobotDataset.create(
         repo_id=repo_id or f"local/{spec.name}_demos",
         fps=int(spec.control_freq),

@@ -35,6 +35,20 @@ from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
 from robot_io.tasks import get_task
 
 
+def warm_start(paths: list[str], spec):
+    """The transitions recorded in earlier jobs' MCAP logs, checked against the task."""
+    from demos.export import read_log_transitions
+
+    tr = read_log_transitions(paths).as_transitions()
+    if tr.obs.shape[1] != spec.obs_dim or tr.action.shape[1] != spec.action_dim:
+        raise ValueError(
+            f"warm_start logs hold {tr.obs.shape[1]}-dim observations and "
+            f"{tr.action.shape[1]}-dim actions; task {spec.name!r} has {spec.obs_dim}, "
+            f"{spec.action_dim}"
+        )
+    return tr
+
+
 def actor_bytes(actor: torch.nn.Module) -> bytes:
     from safetensors.torch import save
 
@@ -61,14 +75,24 @@ class Learner:
         self.counters: Counter = Counter({"lost": 0, "duplicates": 0, "transitions": 0})
         self.sac = SAC(spec.obs_dim, spec.action_dim, cfg.sac)
         demos = load_demos(cfg.demos, cfg.task, cfg.reward)
-        cap = min(cfg.buffer_capacity, cfg.steps + 1)
+        warm = warm_start(cfg.warm_start, spec) if cfg.warm_start else None
+        n_warm = len(warm) if warm is not None else 0
+        cap = min(cfg.buffer_capacity, cfg.steps + 1 + n_warm)
         self.online = ReplayBuffer(cap, spec.obs_dim, spec.action_dim, seed=cfg.seed)
         n_demo = len(demos) if demos is not None else 0
         self.offline = ReplayBuffer(
-            n_demo + cfg.steps + 1, spec.obs_dim, spec.action_dim, seed=cfg.seed + 1
+            n_demo + n_warm + cfg.steps + 1, spec.obs_dim, spec.action_dim, seed=cfg.seed + 1
         )
         if demos is not None:
             self.offline.extend_transitions(demos)
+        if warm is not None:
+            self.online.extend_transitions(warm)
+            m = warm.is_intervention.astype(bool)
+            if m.any():
+                self.offline.extend(warm.obs[m], warm.action[m], warm.reward[m],
+                                    warm.next_obs[m], warm.done[m], warm.is_intervention[m])  # fmt: skip
+            self.counters["warm_start"] = n_warm
+            self.counters["warm_start_interventions"] = int(m.sum())
         self.sampler = MixedSampler(
             self.online, self.offline, cfg.sac.batch_size, cfg.sac.offline_ratio
         )

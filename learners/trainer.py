@@ -41,6 +41,9 @@ class TrainConfig:
     """``sac`` (online, with demos mixed in RLPD-style) or ``bc`` (offline on the demos)."""
     demos: list[str] = field(default_factory=list)
     """LeRobot dataset roots that seed the offline buffer."""
+    warm_start: list[str] = field(default_factory=list)
+    """MCAP logs of earlier jobs whose recorded transitions fill the buffers before training
+    (the learner process; interventions also go to the offline buffer)."""
     steps: int = 30_000
     """Env-step budget (SAC) or gradient steps (BC)."""
     seed: int = 0

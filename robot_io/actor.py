@@ -35,7 +35,13 @@ from robot_io.messages import (
     floats,
 )
 from robot_io.safety import SafetyConfig, SafetyLayer
-from robot_io.tasks import EVAL_SEED_BASE, TaskSpec, get_task, train_seed_base
+from robot_io.tasks import (
+    EVAL_EPISODE_BASE,
+    EVAL_SEED_BASE,
+    TaskSpec,
+    get_task,
+    train_seed_base,
+)
 from robot_io.teleop import TeleopArbiter
 
 
@@ -394,7 +400,9 @@ class Actor:
     def evaluate(self, episodes: int) -> dict:
         self.presence.beat("evaluating")
         rows = [
-            self.episode(10_000_000 + self._next_seq("eval_ep"), EVAL_SEED_BASE + k, train=False)
+            self.episode(
+                EVAL_EPISODE_BASE + self._next_seq("eval_ep"), EVAL_SEED_BASE + k, train=False
+            )
             for k in range(episodes)
         ]
         ok = [r for r in rows if r["success"]]

@@ -33,7 +33,7 @@ import zenoh
 from robot_io.link import Inbox, Keys, Presence
 from robot_io.messages import Metrics, Observation, TeleopCommand, encode
 from robot_io.safety import WORKSPACES
-from robot_io.tasks import EVAL_SEED_BASE, TaskSpec, get_task
+from robot_io.tasks import EVAL_EPISODE_BASE, TaskSpec, get_task
 
 
 @dataclass
@@ -79,7 +79,7 @@ class SupervisorLogic:
     def _new_episode(self, o: Observation) -> dict | None:
         done = self.ep_stats if self.episode is not None and self.train else None
         self.episode = o.episode
-        self.train = o.seed is None or o.seed < EVAL_SEED_BASE
+        self.train = o.episode < EVAL_EPISODE_BASE
         if self.train:
             self.episodes_seen += 1
         self.best, self.best_step = -np.inf, 0

@@ -24,6 +24,8 @@ RewardMode = Literal["dense", "sparse"]
 # TRAIN_SEED_OFFSET up, evaluation from EVAL_SEED_BASE up: no two sets share an initial state.
 TRAIN_SEED_OFFSET = 500_000
 EVAL_SEED_BASE = 1_000_000
+EVAL_EPISODE_BASE = 10_000_000
+"""The actor numbers its evaluation episodes from here (training episodes count from 0)."""
 
 
 def train_seed_base(seed: int, actor: int = 0) -> int:

@@ -56,10 +56,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
         size = request.headers.get("content-length")
-        if size is not None and size.isdigit() and int(size) > settings.max_body_bytes:
-            return JSONResponse(
-                {"detail": f"request body over {settings.max_body_bytes} bytes"}, 413
-            )
+        limit = settings.max_body_bytes
+        if request.url.path == "/v1/datasets/upload":  # streamed to disk, counted there too
+            limit = settings.max_upload_bytes
+        if size is not None and size.isdigit() and int(size) > limit:
+            return JSONResponse({"detail": f"request body over {limit} bytes"}, 413)
         return await call_next(request)
 
     for r in (jobs.router, datasets.router, health.router):

@@ -447,6 +447,8 @@ def _check(resp):
             detail = "; ".join(
                 f"{'.'.join(str(p) for p in d['loc'][1:])}: {d['msg']}" for d in detail
             )
+        elif isinstance(detail, dict) and "problems" in detail:  # a refused dataset
+            detail = detail["error"] + "".join(f"\n  - {p}" for p in detail["problems"])
         _fail(f"HTTP {resp.status_code}: {detail}")
     return resp.json() if resp.content else None
 
@@ -547,30 +549,217 @@ def jobs_watch(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HEL
         raise typer.Exit(1)
 
 
-@datasets_app.command("add")
+def _parse_mapping(items: list[str] | None) -> dict | None:
+    """``--map observation.state=observation.proprio,observation.object`` -> a mapping."""
+    if not items:
+        return None
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not value:
+            _fail(f"--map {item!r}: expected FEATURE=SOURCE[,SOURCE...]")
+        srcs = value.split(",")
+        out[key] = srcs if len(srcs) > 1 else srcs[0]
+    return out
+
+
+def _dataset_table(rows: list[dict]) -> Table:
+    t = Table("id", "name", "task", "episodes", "frames", "success", "mean return", "path")
+    for d in rows:
+        s = d["stats"]
+        succ = s.get("success_rate")
+        ret = s.get("mean_return")
+        t.add_row(
+            d["id"], d["name"], d["task"], str(s.get("episodes", "-")), str(s.get("frames", "-")),
+            "-" if succ is None else f"{succ:.0%}", "-" if ret is None else f"{ret:.2f}", d["path"],
+        )  # fmt: skip
+    return t
+
+
+@datasets_app.command("import")
+def datasets_import(
+    path: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset root (or .tar/.zip).")],
+    task: Annotated[str, typer.Option(help="Task the dataset is for.")] = "lift",
+    name: Annotated[str | None, typer.Option()] = None,
+    map_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--map",
+            help="FEATURE=SOURCE[,SOURCE...] (repeatable), e.g. "
+            "observation.state=observation.proprio,observation.object",
+        ),
+    ] = None,
+    on_server: Annotated[
+        bool, typer.Option(help="PATH is on the server's disk: import it from there.")
+    ] = False,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """Validate and import a dataset: uploaded as an archive (default), or from the server's
+    disk with --on-server. A refused dataset lists every problem."""
+    import tarfile
+    import tempfile
+
+    mapping = _parse_mapping(map_)
+    with _client(url) as c:
+        if on_server:
+            body = {"path": str(path.resolve()), "task": task, "name": name, "mapping": mapping}
+            ds = _check(c.post("/v1/datasets", json=body))
+        else:
+            if not path.exists():
+                _fail(f"{path}: no such file or directory")
+            with tempfile.TemporaryDirectory() as tmp:
+                archive = path
+                if path.is_dir():
+                    archive = Path(tmp) / f"{path.name}.tar.gz"
+                    with tarfile.open(archive, "w:gz") as t:
+                        t.add(path, arcname=path.name)
+                form = {"task": task, "name": name or path.name}
+                if mapping:
+                    form["mapping"] = json.dumps(mapping)
+                with open(archive, "rb") as f:
+                    c.timeout = 600
+                    ds = _check(c.post("/v1/datasets/upload", data=form,
+                                       files={"file": (archive.name, f)}))  # fmt: skip
+    console.print(_dataset_table([ds]))
+
+
+@datasets_app.command("add", hidden=True)
 def datasets_add(
     path: Annotated[Path, typer.Argument(help="LeRobot dataset root on the server.")],
     task: Annotated[str, typer.Option(help="Task the dataset is for.")] = "lift",
     name: Annotated[str | None, typer.Option()] = None,
     url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
 ) -> None:
-    """Register a dataset already on the server's disk; prints its id."""
-    with _client(url) as c:
-        ds = _check(
-            c.post("/v1/datasets", json={"path": str(path.resolve()), "task": task, "name": name})
-        )
-    console.print_json(json.dumps(ds))
+    """Same as `datasets import --on-server`."""
+    datasets_import(path, task, name, None, True, url)
 
 
 @datasets_app.command("list")
 def datasets_list(url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
-    """List registered datasets."""
+    """List imported datasets."""
     with _client(url) as c:
-        rows = _check(c.get("/v1/datasets"))
-    t = Table("id", "name", "task", "transitions", "path")
-    for d in rows:
-        t.add_row(d["id"], d["name"], d["task"], str(d["stats"].get("transitions")), d["path"])
+        console.print(_dataset_table(_check(c.get("/v1/datasets"))))
+
+
+@datasets_app.command("show")
+def datasets_show(ds_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None):
+    """One dataset, with all its stats."""
+    with _client(url) as c:
+        console.print_json(json.dumps(_check(c.get(f"/v1/datasets/{ds_id}"))))
+
+
+@datasets_app.command("delete")
+def datasets_delete(
+    ds_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None
+) -> None:
+    """Delete a dataset (refused while a queued or running job uses it)."""
+    with _client(url) as c:
+        _check(c.delete(f"/v1/datasets/{ds_id}"))
+    console.print(f"deleted {ds_id}")
+
+
+@app.command()
+def replay(
+    files: Annotated[list[Path], typer.Argument(help="MCAP files (a job's logs).")],
+    speed: Annotated[float, typer.Option(help="Playback speed (inf: as fast as possible).")] = 1.0,
+    topics: Annotated[
+        list[str] | None,
+        typer.Option(help="Only topics matching this glob (relative to hil/<job>/; repeatable)."),
+    ] = None,
+    loop: Annotated[bool, typer.Option(help="Start again at the end, until Ctrl-C.")] = False,
+    job: Annotated[
+        str | None, typer.Option(help="Publish under hil/<job>/ instead of the recorded job.")
+    ] = None,
+    connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+) -> None:
+    """Re-publish recorded messages on zenoh at their recorded timing (like `rosbag play`);
+    a truncated log replays every complete chunk. Replaying into a running job's namespace
+    sends it commands: use --job or --topics there."""
+    from robot_io.replay import main
+
+    for f in files:
+        if not f.is_file():
+            _fail(f"{f}: no such file")
+    try:
+        main(files, connect=connect, speed=speed, topics=topics or None, loop=loop, job=job)
+    except ValueError as e:
+        _fail(str(e))
+
+
+logs_app = typer.Typer(help="MCAP logs: export to LeRobot, verify by re-simulation.")
+app.add_typer(logs_app, name="logs")
+
+
+@logs_app.command("export")
+def logs_export(
+    files: Annotated[list[Path], typer.Argument(help="MCAP files of one job.")],
+    to: Annotated[Path, typer.Option(help="Directory of the new LeRobot dataset.")],
+    only: Annotated[
+        str | None, typer.Option(help="interventions (each human run) or successes.")
+    ] = None,
+    task: Annotated[str | None, typer.Option(help="Default: the job spec in the log.")] = None,
+    overwrite: Annotated[bool, typer.Option()] = False,
+) -> None:
+    """Write the recorded transitions as a LeRobot v3.0 dataset."""
+    from tqdm import tqdm
+
+    from demos.export import export_logs
+
+    if only not in (None, "interventions", "successes"):
+        _fail(f"--only must be interventions or successes, not {only!r}")
+    for f in files:
+        if not f.is_file():
+            _fail(f"{f}: no such file")
+    bar = tqdm(unit="episode", desc="export")
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        rep = export_logs(files, to, only=only, task=task, overwrite=overwrite, progress=progress)
+    except (ValueError, FileExistsError) as e:
+        _fail(str(e))
+    finally:
+        bar.close()
+    console.print(
+        f"wrote {rep.path}: {rep.episodes} episodes, {rep.frames} frames "
+        f"(of {rep.source_transitions} recorded transitions)"
+        + (" [yellow](the log was truncated)[/yellow]" if rep.truncated_log else "")
+    )
+
+
+@logs_app.command("verify")
+def logs_verify(
+    files: Annotated[list[Path], typer.Argument(help="MCAP files of one job.")],
+    task: Annotated[str | None, typer.Option(help="Default: the job spec in the log.")] = None,
+    tolerance: Annotated[float, typer.Option(help="Deviation that counts as faithful.")] = 1e-4,
+) -> None:
+    """Re-simulate every recorded episode from its seed and actions; report the largest
+    deviation of the observations from the recording, per episode."""
+    from robot_io.verify import verify_logs
+
+    try:
+        rep = verify_logs(files, task=task)
+    except ValueError as e:
+        _fail(str(e))
+    t = Table("robot", "episode", "seed", "steps", "max |obs dev|", "at step", "flag diffs", "note")
+    for e in rep.episodes:
+        dev = "-" if e.max_obs_dev is None else f"{e.max_obs_dev:.2e}"
+        t.add_row(str(e.robot), str(e.episode), str(e.seed), str(e.steps), dev,
+                  str(e.worst_step), str(e.flag_mismatches), e.problem or "")  # fmt: skip
     console.print(t)
+    worst = rep.max_dev
+    bad = [e for e in rep.episodes if (e.max_obs_dev or 0) > tolerance or e.flag_mismatches]
+    console.print(
+        f"{len(rep.episodes)} episodes, largest deviation "
+        f"{'-' if worst is None else f'{worst:.2e}'}"
+        + (" [yellow](truncated log)[/yellow]" if rep.truncated else "")
+    )
+    if bad:
+        console.print(f"[red]{len(bad)} episodes deviate by more than {tolerance:g}[/red]")
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -49,7 +49,7 @@ class LearnerSpec(BaseModel):
 
         from learners.trainer import TrainConfig
 
-        allowed = {f.name for f in fields(TrainConfig)} - {"task", "demos", "steps", "seed", "sac", "bc", "algo", "eval_every", "eval_episodes", "final_eval_episodes"}  # fmt: skip
+        allowed = {f.name for f in fields(TrainConfig)} - {"task", "demos", "warm_start", "steps", "seed", "sac", "bc", "algo", "eval_every", "eval_episodes", "final_eval_episodes"}  # fmt: skip
         unknown = set(v) - allowed
         if unknown:
             raise ValueError(
@@ -66,6 +66,11 @@ class JobSpecIn(BaseModel):
     learner: LearnerSpec = Field(default_factory=LearnerSpec)
     datasets: list[str] = Field(
         default_factory=list, description="Dataset ids for the demo buffer."
+    )
+    warm_start: list[str] = Field(
+        default_factory=list,
+        description="Ids of earlier jobs of the same task whose recorded transitions (their "
+        "MCAP logs) fill the buffers before training.",
     )
     steps: int = Field(30_000, ge=1, le=10_000_000, description="Env-step budget per actor.")
     eval: EvalSchedule = Field(default_factory=EvalSchedule)
@@ -103,6 +108,14 @@ class JobSpecIn(BaseModel):
         return v
 
 
+class ExportIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    only: Literal["interventions", "successes"] | None = Field(
+        None, description="Keep each run of human steps, or the episodes that succeeded."
+    )
+    name: str | None = None
+
+
 class JobOut(BaseModel):
     id: str
     state: str
@@ -125,9 +138,14 @@ class JobPage(BaseModel):
 
 class DatasetIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    path: str = Field(description="LeRobot v3.0 dataset root on the server.")
+    path: str = Field(description="LeRobot v3.0 dataset root on the server (copied in).")
     task: str
     name: str | None = None
+    mapping: dict[str, str | list[str]] | None = Field(
+        None,
+        description="Task feature -> the dataset's feature name(s), concatenated in order, "
+        'e.g. {"observation.state": ["observation.proprio", "observation.object"]}.',
+    )
 
     _known_task = field_validator("task")(_registered_task)
 

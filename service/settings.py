@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     """Jobs running at once; the others stay queued (one lift job uses both cores here)."""
     max_body_bytes: int = 1 << 20
     """Largest JSON request body."""
+    max_upload_bytes: int = 4 << 30
+    """Largest dataset archive upload, and the most it may unpack to."""
     start_jobs: bool = True
     """False: accept and queue jobs but start none (maintenance; the API fuzz test)."""
     max_restarts: int = Field(3, ge=0)
@@ -42,3 +44,7 @@ class Settings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    @property
+    def datasets_dir(self) -> Path:
+        return self.data_dir / "datasets"

@@ -155,6 +155,13 @@ class Store:
         with self.session() as s:
             return s.get(Dataset, ds_id)
 
+    def delete_dataset(self, ds_id: str) -> None:
+        with self.session() as s:
+            ds = s.get(Dataset, ds_id)
+            if ds is not None:
+                s.delete(ds)
+                s.commit()
+
     def list_datasets(self) -> list[Dataset]:
         with self.session() as s:
             return list(s.scalars(select(Dataset).order_by(Dataset.created_at.desc())))

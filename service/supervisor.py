@@ -24,7 +24,9 @@ from service.settings import Settings
 from service.store import JobState, Store
 
 
-def spec_to_runner(job_id: str, spec: dict, dataset_paths: list[str]) -> JobSpec:
+def spec_to_runner(
+    job_id: str, spec: dict, dataset_paths: list[str], warm_logs: list[str] | None = None
+) -> JobSpec:
     """The REST job spec (``JobSpecIn`` as a dict) as the runner's :class:`JobSpec`."""
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
@@ -33,7 +35,8 @@ def spec_to_runner(job_id: str, spec: dict, dataset_paths: list[str]) -> JobSpec
     ev = spec["eval"]
     learner = spec["learner"]
     train = TrainConfig(
-        task=spec["task"], demos=dataset_paths, steps=spec["steps"], seed=spec["seed"],
+        task=spec["task"], demos=dataset_paths, warm_start=warm_logs or [],
+        steps=spec["steps"], seed=spec["seed"],
         reward=spec["reward"], eval_every=ev["every"], eval_episodes=ev["episodes"],
         final_eval_episodes=ev["final_episodes"], sac=SACConfig.from_dict(learner["sac"]),
         **learner["train"],
@@ -158,7 +161,16 @@ class Supervisor:
                                       reason=f"dataset {ds_id} no longer exists")  # fmt: skip
                 return
             paths.append(ds.path)
-        spec = spec_to_runner(job.id, job.spec, paths)
+        logs = []
+        for src in job.spec.get("warm_start", []):
+            earlier = self.store.get_job(src)
+            found = sorted((Path(earlier.run_dir) / "logs").glob("*.mcap")) if earlier else []
+            if not found:
+                self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
+                                      reason=f"warm_start job {src} has no logs any more")  # fmt: skip
+                return
+            logs += [str(f) for f in found]
+        spec = spec_to_runner(job.id, job.spec, paths, logs)
         self.store.update_job(job.id, state=JobState.starting, started_at=time.time())
 
         def on_update(kind: str, **info) -> None:

@@ -1,43 +1,91 @@
-"""/v1/datasets: register a LeRobot dataset on the server's disk, list them."""
+"""/v1/datasets: import LeRobot v3.0 datasets (a path on the server, or an uploaded tar/zip
+archive), validated against the task and stored under the data directory; list, show,
+delete (refused while a queued or running job uses the dataset)."""
 
 from __future__ import annotations
 
+import json
 import time
 import uuid
 from pathlib import Path
+from typing import Annotated
 
-import numpy as np
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, File, Form, HTTPException, Request, UploadFile
 
 from service.schemas import DatasetIn, DatasetOut, dataset_out
-from service.store import Dataset
+from service.store import ACTIVE, Dataset
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
 
-@router.post("", status_code=201, response_model=DatasetOut)
-def register(body: DatasetIn, request: Request) -> DatasetOut:
-    from demos.dataset import DatasetMismatchError, load_transitions
+def _refuse(task: str, problems: list[str]) -> HTTPException:
+    return HTTPException(
+        422, {"error": f"the dataset does not fit task {task!r}", "problems": problems}
+    )
 
-    path = Path(body.path).expanduser().resolve()
-    if not (path / "meta" / "info.json").exists():
-        raise HTTPException(422, f"path: {path} is not a LeRobot dataset (no meta/info.json)")
+
+def _import(request: Request, src: Path, task: str, name: str, mapping, move=False) -> DatasetOut:
+    from demos.validate import DatasetInvalid, import_dataset
+    from robot_io.tasks import TASKS
+
+    if task not in TASKS:
+        raise HTTPException(422, f"task: unknown task {task!r}; registered: {sorted(TASKS)}")
+    settings = request.app.state.settings
+    ds_id = "ds-" + uuid.uuid4().hex[:8]
+    dest = settings.datasets_dir / ds_id
     try:
-        tr = load_transitions(path, body.task)
-    except DatasetMismatchError as e:
-        raise HTTPException(422, f"dataset does not match task {body.task!r}: {e}") from None
-    except Exception as e:  # unreadable parquet, broken metadata: refuse with the reason
-        raise HTTPException(422, f"dataset at {path} cannot be read: {e}") from None
-    ends = np.asarray(tr.done) > 0
-    stats = {
-        "transitions": len(tr),
-        "episodes_ending_in_success": int(ends.sum()),
-        "reward_sum": float(np.sum(tr.reward)),
-    }
-    ds = Dataset(id="ds-" + uuid.uuid4().hex[:8], name=body.name or path.name, task=body.task,
-                 path=str(path), created_at=time.time(), stats=stats)  # fmt: skip
+        rep = import_dataset(src, dest, task, mapping, move=move)
+    except DatasetInvalid as e:
+        raise _refuse(task, e.problems) from None
+    ds = Dataset(id=ds_id, name=name, task=task, path=str(dest.resolve()),
+                 created_at=time.time(), stats=rep.stats)  # fmt: skip
     request.app.state.store.add_dataset(ds)
     return dataset_out(ds)
+
+
+@router.post("", status_code=201, response_model=DatasetOut)
+def register(body: DatasetIn, request: Request) -> DatasetOut:
+    """Import a dataset from a path on the server: validated, then copied into the data
+    directory (a mapping rewrites it with the task's own features)."""
+    path = Path(body.path).expanduser().resolve()
+    if not path.is_dir():
+        raise HTTPException(422, f"path: {path} is not a directory on the server")
+    return _import(request, path, body.task, body.name or path.name, body.mapping)
+
+
+@router.post("/upload", status_code=201, response_model=DatasetOut)
+def upload(
+    request: Request,
+    file: Annotated[UploadFile, File(description="The dataset: tar (.tar, .tar.gz, ...) or zip.")],
+    task: Annotated[str, Form(description="Registered task name.")],
+    name: Annotated[str | None, Form()] = None,
+    mapping: Annotated[str | None, Form(description="Feature mapping as JSON (see POST).")] = None,
+) -> DatasetOut:
+    """Import an uploaded archive: streamed to disk under ``max_upload_bytes``, every member
+    checked (no absolute or ``..`` paths, no links) before extraction."""
+    from service.uploads import BadArchive, TooLarge, extract, remove, save_stream
+
+    settings = request.app.state.settings
+    try:
+        mapping_d = json.loads(mapping) if mapping else None
+    except ValueError as e:
+        raise HTTPException(422, f"mapping: not JSON ({e})") from None
+    work = settings.data_dir / "uploads" / uuid.uuid4().hex[:12]
+    work.mkdir(parents=True)
+    try:
+        archive = work / "archive"
+        try:
+            save_stream(file.file, archive, settings.max_upload_bytes)
+        except TooLarge as e:
+            raise HTTPException(413, str(e)) from None
+        try:
+            root = extract(archive, work / "x", settings.max_upload_bytes)
+        except (BadArchive, OSError, EOFError) as e:
+            raise HTTPException(422, f"file: {e}") from None
+        default = Path(file.filename or "upload").name.split(".")[0] or "upload"
+        return _import(request, root, task, name or default, mapping_d, move=True)
+    finally:
+        remove(work)
 
 
 @router.get("", response_model=list[DatasetOut])
@@ -45,9 +93,29 @@ def list_datasets(request: Request) -> list[DatasetOut]:
     return [dataset_out(d) for d in request.app.state.store.list_datasets()]
 
 
-@router.get("/{ds_id}", response_model=DatasetOut)
-def show(ds_id: str, request: Request) -> DatasetOut:
+def _get(request: Request, ds_id: str):
     ds = request.app.state.store.get_dataset(ds_id)
     if ds is None:
         raise HTTPException(404, f"dataset {ds_id!r} not found")
-    return dataset_out(ds)
+    return ds
+
+
+@router.get("/{ds_id}", response_model=DatasetOut)
+def show(ds_id: str, request: Request) -> DatasetOut:
+    return dataset_out(_get(request, ds_id))
+
+
+@router.delete("/{ds_id}", status_code=204)
+def delete(ds_id: str, request: Request) -> None:
+    """Remove a dataset (and its files, when they are in the data directory)."""
+    import shutil
+
+    store, settings = request.app.state.store, request.app.state.settings
+    ds = _get(request, ds_id)
+    users = [j.id for j in store.jobs_in(ACTIVE) if ds_id in j.spec.get("datasets", [])]
+    if users:
+        raise HTTPException(409, f"dataset {ds_id!r} is used by active jobs {users}")
+    store.delete_dataset(ds_id)
+    path = Path(ds.path)
+    if path.is_relative_to(settings.datasets_dir.resolve()):
+        shutil.rmtree(path, ignore_errors=True)

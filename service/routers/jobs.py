@@ -14,7 +14,7 @@ from pathlib import Path
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
-from service.schemas import JobOut, JobPage, JobSpecIn, job_out
+from service.schemas import DatasetOut, ExportIn, JobOut, JobPage, JobSpecIn, job_out
 from service.store import ACTIVE, FINISHED, JobState
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -56,6 +56,16 @@ def submit(spec: JobSpecIn, request: Request) -> JobOut:
                 422,
                 f"datasets: {ds_id!r} is a {ds.task!r} dataset, the job's task is {spec.task!r}",
             )
+    for src in spec.warm_start:
+        earlier = store.get_job(src)
+        if earlier is None:
+            raise HTTPException(422, f"warm_start: unknown job id {src!r}")
+        if earlier.spec["task"] != spec.task:
+            raise HTTPException(
+                422, f"warm_start: job {src!r} ran {earlier.spec['task']!r}, not {spec.task!r}"
+            )
+        if not list((Path(earlier.run_dir) / "logs").glob("*.mcap")):
+            raise HTTPException(422, f"warm_start: job {src!r} has no MCAP logs")
     job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     run_dir = request.app.state.settings.jobs_dir / job_id
     run_dir.mkdir(parents=True)
@@ -207,3 +217,28 @@ def log_download(job_id: str, name: str, request: Request) -> FileResponse:
     if "/" in name or not name.endswith(".mcap") or not f.is_file():
         raise HTTPException(404, f"no log {name!r}")
     return FileResponse(f, media_type="application/octet-stream", filename=name)
+
+
+@router.post("/{job_id}/export", status_code=201, response_model=DatasetOut)
+def export(job_id: str, body: ExportIn, request: Request) -> DatasetOut:
+    """Write the job's recorded transitions as a LeRobot dataset and register it (a running
+    job's log is exported up to its last complete chunk)."""
+    from demos.export import export_logs
+    from service.routers.datasets import _import
+
+    job = _job(request, job_id)
+    files = sorted((Path(job.run_dir) / "logs").glob("*.mcap"))
+    if not files:
+        raise HTTPException(409, f"job {job_id!r} has no MCAP logs yet")
+    settings = request.app.state.settings
+    tmp = settings.data_dir / "uploads" / f"export-{uuid.uuid4().hex[:12]}"
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        try:
+            export_logs(files, tmp, only=body.only, task=job.spec["task"])
+        except ValueError as e:
+            raise HTTPException(422, f"nothing to export: {e}") from None
+        name = body.name or f"{job_id} {body.only or 'all'}"
+        return _import(request, tmp, job.spec["task"], name, None, move=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -6,14 +6,18 @@ from __future__ import annotations
 
 import contextlib
 import json
+import subprocess
+import sys
 from collections import Counter
 
 import numpy as np
 from mcap.reader import make_reader
 
+from demos.export import export_logs
 from robot_io.human import HumanConfig, SupervisorLogic
 from robot_io.messages import DecodeError, Observation, TeleopCommand, TransitionBatch, decode
-from robot_io.tasks import EVAL_SEED_BASE, make_env
+from robot_io.tasks import EVAL_EPISODE_BASE, EVAL_SEED_BASE, make_env, train_seed_base
+from robot_io.verify import verify_logs
 from service.runner import JobRunner
 from tests.service.test_run import small_spec
 
@@ -42,17 +46,18 @@ def test_takes_over_a_stuck_policy_for_a_bounded_time_and_its_budget_decays():
     logic = SupervisorLogic(env.spec, cfg)
     hold = lambda o: np.zeros(7, np.float32)  # noqa: E731 - a policy that never moves
     try:
-        _, took = rollout(env, logic, seed=5, episode=0, policy=hold)
+        # a training episode of job seed 1 (its seeds lie above the evaluation seeds)
+        _, took = rollout(env, logic, seed=train_seed_base(1) + 5, episode=0, policy=hold)
         first = took.index(True)  # the step of the first takeover
         # patience: the policy gets 10 steps after its last progress (the first step's
-        # reach reward) before the human takes over
-        assert 10 <= first <= 12, took
+        # reach reward, which settles over the first steps) before the human takes over
+        assert 10 <= first <= 20, took
         runs = np.diff(np.r_[0, np.asarray(took, int), 0])
         lengths = np.flatnonzero(runs == -1) - np.flatnonzero(runs == 1)
         assert lengths.max() <= 10 and sum(took) == 35  # bounded takeovers, budget
         assert len(lengths) >= 2  # handed back, then taken over again
         # evaluation episodes are never touched, and do not count for the budget
-        _, took = rollout(env, logic, seed=EVAL_SEED_BASE, episode=10_000_000, policy=hold)
+        _, took = rollout(env, logic, seed=EVAL_SEED_BASE, episode=EVAL_EPISODE_BASE, policy=hold)
         assert not any(took)
         _, took = rollout(env, logic, seed=6, episode=1, policy=hold)
         assert logic.ep_stats["budget"] == 18 and sum(took) == 18  # 35 * 0.5
@@ -107,3 +112,14 @@ def test_scripted_interventions_reach_both_buffers_and_the_log(lift_demos, tmp_p
     episodes = [r for r in rows if r["kind"] == "episode"]
     assert sum(r["interventions"] for r in episodes) == n
     assert any(r["kind"] == "human" for r in rows)
+
+    # the log is a faithful record: re-simulating every episode reproduces it
+    rep = verify_logs(summary["mcap"])
+    assert len(rep.episodes) >= 3 and not any(e.problem for e in rep.episodes)
+    assert rep.max_dev < 1e-5 and not any(e.flag_mismatches for e in rep.episodes)
+    out = subprocess.run([sys.executable, "-m", "service.cli", "logs", "verify", *summary["mcap"]],
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert out.returncode == 0 and "largest deviation" in out.stdout, out.stdout + out.stderr
+    # ... and the human's runs export as demonstrations
+    ex = export_logs(summary["mcap"], tmp_path / "human-demos", only="interventions")
+    assert ex.frames == n and ex.episodes >= 1

@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import httpx
-import pytest
 
 from robot_io.link import free_port
 
@@ -73,14 +72,6 @@ class Service:
                 self.proc.wait(120)
             except subprocess.TimeoutExpired:
                 self.kill()
-
-
-@pytest.fixture()
-def service(tmp_path):
-    svc = Service(tmp_path / "data")
-    svc.start()
-    yield svc
-    svc.stop()
 
 
 def wait_job(c: httpx.Client, job_id: str, states: set[str], timeout: float = 300) -> dict:

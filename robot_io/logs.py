@@ -1,0 +1,78 @@
+"""Reading the recorder's MCAP logs back: every message in file order, from complete files
+and from truncated ones (a crashed or killed run: no summary, no footer, a torn last chunk).
+
+:class:`LogReader` streams records with mcap's ``StreamReader`` (chunks are decompressed as
+they come), so it never needs the summary section; a torn tail ends the iteration and sets
+``truncated`` (with the reason), and every message of the complete chunks before it has been
+yielded. The recorder writes from one thread in arrival order, so file order is log-time
+order.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    topic: str
+    log_time: int
+    """Nanoseconds since the epoch at which the recorder received the message."""
+    publish_time: int
+    data: bytes
+    schema: str | None
+
+
+class LogReader:
+    """Iterate over one MCAP file's messages; ``metadata`` fills in as records are read."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.truncated = False
+        self.reason: str | None = None
+        self.messages = 0
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str | None]] = {}
+        footer = False
+        with open(self.path, "rb") as f:
+            try:
+                for rec in StreamReader(f, skip_magic=False).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec.name
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id))
+                    elif isinstance(rec, Metadata):
+                        self.metadata[rec.name] = dict(rec.metadata)
+                    elif isinstance(rec, Message):
+                        topic, schema = channels[rec.channel_id]
+                        self.messages += 1
+                        yield LogMessage(topic, rec.log_time, rec.publish_time, rec.data, schema)
+                    elif isinstance(rec, Footer):
+                        footer = True
+            except (McapError, EOFError, ValueError, AssertionError, KeyError) as e:
+                self.truncated, self.reason = True, f"{type(e).__name__}: {e}"
+        if not footer and not self.truncated:
+            self.truncated, self.reason = True, "no footer (the file was not closed)"
+
+    def job_spec(self) -> dict | None:
+        raw = self.metadata.get("hilserve", {}).get("job_spec")
+        return json.loads(raw) if raw else None
+
+
+def read_messages(paths, topics: list[str] | None = None) -> Iterator[LogMessage]:
+    """Messages of several files in order (files sorted by name: the recorder numbers them),
+    optionally only those whose topic ends with one of ``topics`` (e.g. ``"transitions"``)."""
+    for p in sorted(Path(x) for x in paths):
+        for m in LogReader(p):
+            if topics is None or any(m.topic.endswith(t) for t in topics):
+                yield m

@@ -1,0 +1,119 @@
+"""``hilserve logs verify``: is a log a faithful record? Re-simulate every recorded episode.
+
+For each robot episode in the log (its ``robot/<i>/obs`` messages), the task is reset with the
+recorded seed and the actions the robot reported executing (``Observation.action``) are
+stepped in order; the largest absolute difference between the simulated and the recorded
+observation vectors, and any disagreement of reward, success and termination, is reported per
+episode. A lockstep run on the same MuJoCo/robosuite build gives zero up to float32 rounding;
+a large deviation means the log misses messages, was recorded on a different build or model,
+or the robot was not the simulator this code builds.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+
+from robot_io.logs import LogReader
+from robot_io.messages import DecodeError, Observation, decode
+
+
+@dataclass
+class EpisodeCheck:
+    robot: int
+    episode: int
+    seed: int | None
+    steps: int
+    max_obs_dev: float | None
+    """Largest |simulated - recorded| over every observation element and step."""
+    worst_step: int | None
+    flag_mismatches: int
+    """Steps whose reward, success or terminated/truncated flags differ."""
+    problem: str | None = None
+    """Why (part of) the episode could not be checked: no seed, a gap in the steps."""
+
+
+@dataclass
+class VerifyReport:
+    files: list[str]
+    task: str
+    episodes: list[EpisodeCheck] = field(default_factory=list)
+    truncated: bool = False
+    undecodable: int = 0
+
+    @property
+    def max_dev(self) -> float | None:
+        devs = [e.max_obs_dev for e in self.episodes if e.max_obs_dev is not None]
+        return max(devs) if devs else None
+
+
+def _episodes(paths, report: VerifyReport) -> tuple[dict, dict]:
+    """Observations by (robot, episode), in step order; and the job spec from the metadata."""
+    eps: dict[tuple[int, int], dict[int, Observation]] = defaultdict(dict)
+    job_spec: dict = {}
+    for p in sorted(Path(x) for x in paths):
+        reader = LogReader(p)
+        for m in reader:
+            if not m.topic.endswith("/obs") or "/robot/" not in m.topic:
+                continue
+            try:
+                o = decode(Observation, m.data)
+            except DecodeError:
+                report.undecodable += 1
+                continue
+            eps[(o.robot, o.episode)][o.step] = o  # a re-sent step keeps its last copy
+        report.truncated |= reader.truncated
+        job_spec = job_spec or reader.job_spec() or {}
+    return {k: [v[s] for s in sorted(v)] for k, v in sorted(eps.items())}, job_spec
+
+
+def verify_logs(paths, task: str | None = None, reward: str | None = None) -> VerifyReport:
+    """Re-simulate every episode of the logs ``paths`` (one job's files); ``task`` and
+    ``reward`` default to the job spec stored in the log's metadata."""
+    from robot_io.tasks import make_env
+
+    report = VerifyReport(files=[str(p) for p in paths], task=task or "")
+    episodes, job_spec = _episodes(paths, report)
+    train = job_spec.get("train", {})
+    report.task = report.task or train.get("task", "")
+    if not report.task:
+        raise ValueError("the log names no task (no job spec in its metadata): pass a task")
+    env = make_env(report.task, reward=reward or train.get("reward", "sparse"))
+    try:
+        for (robot, episode), obs in episodes.items():
+            report.episodes.append(_check(env, robot, episode, obs))
+    finally:
+        env.close()
+    return report
+
+
+def _check(env, robot: int, episode: int, obs: list[Observation]) -> EpisodeCheck:
+    first = obs[0]
+    if first.step != 0 or first.seed is None:
+        why = "no reset observation (step 0) in the log" if first.step != 0 else "no seed"
+        return EpisodeCheck(robot, episode, first.seed, len(obs), None, None, 0, why)
+    sim = env.reset(seed=first.seed)
+    dev, worst, flags = float(np.max(np.abs(sim - first.obs_array()))), 0, 0
+    problem = None
+    for prev, o in pairwise(obs):
+        if o.step != prev.step + 1:
+            problem = f"steps {prev.step + 1}..{o.step - 1} are missing; checked up to {prev.step}"
+            break
+        if o.action is None:
+            problem = f"step {o.step} has no executed action"
+            break
+        r = env.step(np.asarray(o.action, dtype=np.float32))
+        d = float(np.max(np.abs(r.obs - o.obs_array())))
+        if d > dev:
+            dev, worst = d, o.step
+        flags += (
+            abs(r.reward - o.reward) > 1e-5
+            or r.success != o.success
+            or r.terminated != o.terminated
+            or r.truncated != o.truncated
+        )
+    return EpisodeCheck(robot, episode, first.seed, len(obs) - 1, dev, worst, flags, problem)
