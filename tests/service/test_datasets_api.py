@@ -117,11 +117,12 @@ def test_imports_are_validated_and_nothing_bad_is_kept(service, tmp_path, lift_d
     assert not (service.data_dir / "escaped.txt").exists()
 
 
-def test_export_round_trip_warm_start_and_guarded_delete(service, lift_demos):
+def test_export_round_trip_warm_start_and_guarded_delete(service, tmp_path):
     from demos.export import read_log_transitions
 
     with service.client() as c:
-        ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+        # a dataset made with lerobot's own API seeds the first job
+        ds = upload(c, tar_of(lerobot_made(tmp_path / "theirs", episodes=2))).json()
         job = submit(c, ds["id"], 120)
         r = c.delete(f"/v1/datasets/{ds['id']}")
         assert r.status_code == 409 and job["id"] in r.text
