@@ -33,7 +33,12 @@ def job_spec(mode: str, seed: int, demos: str, args) -> object:
     actor = ActorConfig(
         task="lift", steps=args.steps, seed=seed, final_eval_episodes=args.episodes, **ev
     )
-    return JobSpec(job=f"iv-{mode}-s{seed}", train=train, actor=actor, interventions=mode)
+    from robot_io.human import HumanConfig
+
+    human = HumanConfig(**json.loads(args.human))
+    return JobSpec(
+        job=f"iv-{mode}-s{seed}", train=train, actor=actor, interventions=mode, human=human
+    )
 
 
 def run_one(mode: str, seed: int, demos: str, out: Path, args) -> dict:
@@ -52,6 +57,16 @@ def run_one(mode: str, seed: int, demos: str, out: Path, args) -> dict:
         flush=True,
     )
     return s
+
+
+def takeover_share(run_dir: str | Path) -> tuple[float, float]:
+    """Share of training episodes with a takeover in the first and the last quarter."""
+    from learners.trainer import read_metrics
+
+    rows = [r for r in read_metrics(Path(run_dir) / "metrics.jsonl") if r["kind"] == "human"]
+    q = max(len(rows) // 4, 1)
+    share = lambda part: sum(r["takeovers"] > 0 for r in part) / max(len(part), 1)  # noqa: E731
+    return share(rows[:q]), share(rows[-q:])
 
 
 def episode_rows(run_dir: str | Path) -> list[dict]:
@@ -110,25 +125,32 @@ def plot(results: dict[str, list[dict]], out: Path, bin_steps: int) -> Path:
     return out
 
 
+def _median_steps(steps: list[int | None], budget: int) -> str:
+    """Median of steps-to-threshold, a run that never got there counting as over budget."""
+    ranked = sorted(x if x is not None else float("inf") for x in steps)
+    m = ranked[len(ranked) // 2]
+    return f"> {budget:,}" if m == float("inf") else f"{m:,.0f}"
+
+
 def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
     rows = [
-        "| interventions | seeds | env steps to >= 90% (median; per seed) | mean eval success "
+        "| interventions | seeds | env steps to >= 90% (median; per seed) | ... not counting "
+        "the evaluation before training | mean eval success "
         "over training (median; per seed) | final success (median) | intervention rate, first"
-        f" / last {bin_steps} steps (median) | human steps (median) | wall per run |",
-        "|---|---|---|---|---|---|---|---|",
+        f" / last {bin_steps} steps (median) | episodes with a takeover, first / last quarter "
+        "(median) | human steps (median) | wall per run |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mode, runs in results.items():
         if not runs:
             continue
+        from learners.trainer import steps_to_threshold
+
         steps = [s["steps_to_90"] for s in runs]
-        reached = [x for x in steps if x is not None]
-        if len(reached) == len(steps):
-            med = f"{statistics.median(steps):,.0f}"
-        else:  # a run that never reached 90% counts as "more than the budget"
-            ranked = sorted(x if x is not None else float("inf") for x in steps)
-            m = ranked[len(ranked) // 2]
-            med = f"> {budget:,}" if m == float("inf") else f"{m:,.0f}"
+        later = [steps_to_threshold([e for e in s["evals"] if e["step"] > 0], 0.9) for s in runs]
+        med, med_later = _median_steps(steps, budget), _median_steps(later, budget)
         per_seed = ", ".join("-" if x is None else f"{x:,}" for x in steps)
+        per_later = ", ".join("-" if x is None else f"{x:,}" for x in later)
         final = statistics.median(s["final_eval"]["success_rate"] for s in runs)
         means = [statistics.mean(e["success_rate"] for e in s["evals"]) for s in runs]
         mean_txt = f"{statistics.median(means):.0%} ({', '.join(f'{m:.0%}' for m in means)})"
@@ -140,11 +162,15 @@ def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
                 sum(r["interventions"] for r in episode_rows(s["dir"])) for s in runs
             )
             human_txt = f"{human:,.0f}"
+            shares = [takeover_share(s["dir"]) for s in runs]
+            share_txt = f"{statistics.median(a for a, _ in shares):.0%} / "
+            share_txt += f"{statistics.median(b for _, b in shares):.0%}"
         else:
-            rate, human_txt = "-", "0"
+            rate, human_txt, share_txt = "-", "0", "-"
         wall = statistics.median(s["wall_s"] for s in runs) / 60
         rows.append(
-            f"| {mode} | {len(runs)} | {med} ({per_seed}) | {mean_txt} | {final:.0%} | {rate} | "
+            f"| {mode} | {len(runs)} | {med} ({per_seed}) | {med_later} ({per_later}) | "
+            f"{mean_txt} | {final:.0%} | {rate} | {share_txt} | "
             f"{human_txt} | {wall:.1f} min |"
         )
     return "\n".join(rows)
@@ -162,6 +188,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes")
     ap.add_argument("--bin", type=int, default=2_000, help="env steps per intervention-rate bin")
     ap.add_argument("--demos", default=None, help="dataset root (default: record 20 in OUT)")
+    ap.add_argument("--human", default="{}", help='HumanConfig overrides, e.g. {"patience": 30}')
     args = ap.parse_args()
 
     import torch

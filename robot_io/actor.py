@@ -44,6 +44,10 @@ from robot_io.tasks import (
 )
 from robot_io.teleop import TeleopArbiter
 
+REFRESH_S = 0.001
+"""Realtime pacing: how often the actor looks for a newer human command while it waits for
+the robot's next observation (a newer one is forwarded at once)."""
+
 
 class RobotUnavailable(RuntimeError):
     pass
@@ -129,12 +133,12 @@ class RobotClient:
         refresh=None,
     ) -> Observation:
         """Command ``step`` and wait for its observation. ``refresh()`` (realtime pacing) is
-        called every few ms while waiting; a newer action it returns is sent at once, and the
-        robot, holding the newest command, executes it at its next control slot."""
+        called every ``REFRESH_S`` while waiting; a newer action it returns is sent at once,
+        and the robot, holding the newest command, executes it at its next control slot."""
         self._send(episode, step, action, source, version)
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
-            obs = self.obs_in.get(timeout=min(left, 0.005) if refresh else left)
+            obs = self.obs_in.get(timeout=min(left, REFRESH_S) if refresh else left)
             if obs is None:
                 if refresh is not None and (newer := refresh()) is not None:
                     self._send(episode, step, newer[0], newer[1], version)
