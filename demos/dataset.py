@@ -7,6 +7,7 @@ Arrow table (per-item ``__getitem__`` costs ~1 ms a frame).
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 from collections.abc import Callable
@@ -19,6 +20,21 @@ import numpy as np
 from robot_io.tasks import TaskSpec, get_task
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+class _ShortTorchcodecWarning(logging.Filter):
+    """lerobot logs torchcodec's whole loading traceback (~40 lines, one per FFmpeg version)
+    when no FFmpeg libraries are installed; datasets without videos never need it. One line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        if "torchcodec" in msg and "cannot be loaded" in msg:
+            record.msg = "torchcodec cannot be loaded (no FFmpeg libraries): lerobot uses pyav"
+            record.args = ()
+        return True
+
+
+logging.getLogger("lerobot.utils.import_utils").addFilter(_ShortTorchcodecWarning())
 
 STATE, ACTION = "observation.state", "action"
 REWARD, DONE, SUCCESS = "next.reward", "next.done", "next.success"
