@@ -7,8 +7,10 @@ scripted expert when the policy is failing, the way a supervisor does in the HIL
 - **no progress**: the episode's best dense reward (robosuite's staged reach/grasp/lift
   reward, carried by every observation) has not improved by ``progress_eps`` for
   ``patience`` steps;
-- **leaving the workspace**: the end effector is within ``workspace_margin`` metres of a face
-  of the safety layer's workspace box (it would be clipped there).
+- **leaving the workspace**: at its current velocity the end effector would be within
+  ``workspace_margin`` metres of a face of the safety layer's workspace box (or past it)
+  at the next step. A margin on the position alone fired on every grasp: lift's cube sits
+  ~2 cm above the box's floor.
 
 A takeover lasts at most ``takeover_steps`` steps (then control goes back to the policy) and
 is paid from a per-episode budget of intervention steps, ``budget * budget_decay**e`` in the
@@ -42,8 +44,9 @@ class HumanConfig:
     """Steps without progress before taking over."""
     progress_eps: float = 0.01
     """Improvement of the episode's best dense reward that counts as progress."""
-    workspace_margin: float = 0.02
-    """Take over when the end effector is this close (m) to a face of the workspace box."""
+    workspace_margin: float = 0.005
+    """Take over when the end effector, one step ahead at its current velocity, would be this
+    close (m) to a face of the workspace box."""
     takeover_steps: int = 80
     """Longest takeover; the lift expert finishes from anywhere in about 60 steps."""
     budget: int = 100
@@ -83,6 +86,7 @@ class SupervisorLogic:
         if self.train:
             self.episodes_seen += 1
         self.best, self.best_step = -np.inf, 0
+        self.prev_eef: np.ndarray | None = None
         self.intervening, self.took = False, 0
         self.ep_stats = {
             "episode": o.episode, "budget": self.budget(), "takeovers": 0, "steps": 0,
@@ -96,8 +100,10 @@ class SupervisorLogic:
         if o.success:
             return None
         p = obs[self.eef]
+        prev, self.prev_eef = self.prev_eef, p
+        ahead = p if prev is None else 2 * p - prev
         m = self.cfg.workspace_margin
-        if (p < self.low + m).any() or (p > self.high - m).any():
+        if (ahead < self.low + m).any() or (ahead > self.high - m).any():
             return "workspace"
         if o.step - self.best_step >= self.cfg.patience:
             return "no_progress"
