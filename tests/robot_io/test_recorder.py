@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
@@ -83,7 +84,9 @@ def test_rotation_by_size_keeps_every_file_readable(router, tmp_path):
     rec = Recorder(rec_session, keys, tmp_path, {"task": "lift"}, rotate_bytes=20_000,
                    chunk_size=4_000, flush_every_s=0.2)  # fmt: skip
     session = open_session(endpoint)
-    pub = session.declare_publisher(keys.obs(0))
+    # as the robot publishes observations: blocking, so a loaded machine slows the burst
+    # instead of dropping from it
+    pub = session.declare_publisher(keys.obs(0), congestion_control=zenoh.CongestionControl.BLOCK)
     time.sleep(0.5)
     n = 200
     rng = np.random.default_rng(0)  # incompressible values: ~1 KB per message after zstd
