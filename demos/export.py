@@ -26,7 +26,7 @@ from demos.dataset import (
     lerobot_features,
     skip_empty_image_embedding,
 )
-from robot_io.logs import LogReader
+from robot_io.logs import LogFiles
 from robot_io.messages import DecodeError, TransitionBatch, decode
 from robot_io.tasks import get_task
 
@@ -53,30 +53,31 @@ class LogTransitions:
     def __len__(self) -> int:
         return len(self.obs)
 
+    @property
+    def episode_key(self) -> np.ndarray:
+        """One number per (actor, episode)."""
+        return self.actor * 10_000_000 + self.episode
+
     def as_transitions(self) -> Transitions:
         return Transitions(
             obs=self.obs, action=self.action, reward=self.reward, next_obs=self.next_obs,
             done=self.terminated.astype(np.float32), is_intervention=self.is_intervention,
-            episode_index=self.actor * 10_000_000 + self.episode,
+            episode_index=self.episode_key,
         )  # fmt: skip
 
 
 def read_log_transitions(paths) -> LogTransitions:
     batches: dict[tuple[int, int], TransitionBatch] = {}
-    task, cut = None, False
-    for p in sorted(Path(x) for x in paths):
-        reader = LogReader(p)
-        for m in reader:
-            if not m.topic.endswith("/transitions"):
-                continue
-            try:
-                b = decode(TransitionBatch, m.data)
-            except DecodeError:
-                continue  # the learner dropped it too
-            batches[(b.actor, b.first)] = b
-        cut |= reader.truncated
-        spec = reader.job_spec()
-        task = task or (spec or {}).get("train", {}).get("task")
+    logs = LogFiles(paths)
+    for m in logs:
+        if not m.topic.endswith("/transitions"):
+            continue
+        try:
+            b = decode(TransitionBatch, m.data)
+        except DecodeError:
+            continue  # the learner dropped it too
+        batches[(b.actor, b.first)] = b
+    task = (logs.job_spec or {}).get("train", {}).get("task")
     cols: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated",
                                              "truncated", "is_intervention", "episode", "step")}  # fmt: skip
     actors: list[int] = []
@@ -96,13 +97,13 @@ def read_log_transitions(paths) -> LogTransitions:
         terminated=a["terminated"][order].astype(bool), truncated=a["truncated"][order].astype(bool),
         is_intervention=a["is_intervention"][order].astype(bool), actor=actor[order],
         episode=a["episode"][order].astype(np.int64), step=a["step"][order].astype(np.int64),
-        task=task, truncated_log=cut,
+        task=task, truncated_log=bool(logs.truncated),
     )  # fmt: skip
 
 
 def _episodes(tr: LogTransitions, only: Only | None) -> list[np.ndarray]:
     """Row indices of each exported episode."""
-    key = tr.actor * 10_000_000 + tr.episode
+    key = tr.episode_key
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     eps = np.split(np.arange(len(tr)), starts[1:])
     if only == "successes":
@@ -163,7 +164,7 @@ def export_logs(
         shutil.rmtree(out)
     episodes = _episodes(tr, only)
     if not episodes:
-        raise ValueError(f"nothing to export: no {only or 'transitions'} in the logs")
+        raise ValueError(f"no {only or 'transitions'} in the logs")
     datasets.disable_progress_bars()
     skip_empty_image_embedding()
     ds = LeRobotDataset.create(

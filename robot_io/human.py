@@ -25,7 +25,6 @@ human is in the loop exactly like the policy. Evaluation episodes are never touc
 from __future__ import annotations
 
 import threading
-import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -141,13 +140,10 @@ class SupervisorLogic:
 
 
 def expert_for(spec: TaskSpec, cfg: HumanConfig):
-    from demos.experts import LiftExpert, StackExpert, make_expert
-
-    if spec.name == "lift":
-        return LiftExpert(spec, cfg.noise, cfg.seed)
-    if spec.name == "stack":
-        return StackExpert(spec, cfg.noise, cfg.seed)
-    from robot_io.tasks import make_env  # the expert needs scene constants (the goal bin)
+    """The task's scripted expert; an env is built once because some experts read scene
+    constants from it (pick_place_can's goal bin)."""
+    from demos.experts import make_expert
+    from robot_io.tasks import make_env
 
     env = make_env(spec.name)
     try:
@@ -231,4 +227,3 @@ def main(job: str, connect: str, task: str, cfg: HumanConfig, robot: int = 0) ->
     finally:
         human.close()
         session.close()
-        time.sleep(0.05)

@@ -69,10 +69,23 @@ class LogReader:
         return json.loads(raw) if raw else None
 
 
-def read_messages(paths, topics: list[str] | None = None) -> Iterator[LogMessage]:
-    """Messages of several files in order (files sorted by name: the recorder numbers them),
-    optionally only those whose topic ends with one of ``topics`` (e.g. ``"transitions"``)."""
-    for p in sorted(Path(x) for x in paths):
-        for m in LogReader(p):
-            if topics is None or any(m.topic.endswith(t) for t in topics):
-                yield m
+class LogFiles:
+    """One job's files (the recorder numbers rotated files: name order is time order).
+
+    Iterating yields every message of every file in order (again on each iteration); after
+    it, ``truncated`` maps each truncated file to its reason and ``job_spec`` is the job spec
+    stored in the files' metadata (None if there is none).
+    """
+
+    def __init__(self, paths):
+        self.paths = sorted(Path(p) for p in paths)
+        self.truncated: dict[Path, str] = {}
+        self.job_spec: dict | None = None
+
+    def __iter__(self) -> Iterator[LogMessage]:
+        for p in self.paths:
+            reader = LogReader(p)
+            yield from reader
+            if reader.truncated:
+                self.truncated[p] = reader.reason or "truncated"
+            self.job_spec = self.job_spec or reader.job_spec()

@@ -26,7 +26,7 @@ import random
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from pathlib import Path
@@ -38,7 +38,7 @@ from mcap.reader import make_reader
 from tqdm import tqdm
 
 from robot_io.link import DEFAULT_PORT, Keys, open_session
-from robot_io.logs import LogMessage, LogReader
+from robot_io.logs import LogFiles, LogMessage
 
 DEFAULT_CONNECT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 SPIN_S = 0.0015
@@ -177,15 +177,6 @@ def _total(files: list[Path], routes: _Routes) -> int | None:
     return None if None in counts else sum(counts)
 
 
-def _messages(files: list[Path], truncated: dict[Path, str]) -> Iterator[LogMessage]:
-    """Every message of ``files`` in order; a truncated file's reason goes to ``truncated``."""
-    for path in files:
-        reader = LogReader(path)
-        yield from reader
-        if reader.truncated:
-            truncated[path] = reader.reason or "truncated"
-
-
 class _Sender:
     """One session's publishers (one per key, declared on first use) and the pass loop."""
 
@@ -275,7 +266,7 @@ def replay(
     total = None if loop else _total(files, routes)
     stop = stop if stop is not None else threading.Event()
     report = ReplayReport(files=files, speed=speed)
-    truncated: dict[Path, str] = {}
+    logs = LogFiles(files)
     own = session is None
     session = open_session(connect) if own else session
     bar = tqdm(total=total, desc="replay", unit="msg", disable=not progress)
@@ -284,7 +275,7 @@ def replay(
     try:
         while True:
             before = report.sent
-            if not sender.one_pass(_messages(files, truncated), report, stop):
+            if not sender.one_pass(logs, report, stop):
                 report.interrupted = True
                 break
             report.passes += 1
@@ -298,8 +289,8 @@ def replay(
         sender.close()
         if own:
             session.close()
-    report.truncated = bool(truncated)
-    report.reason = "; ".join(f"{p.name}: {r}" for p, r in truncated.items()) or None
+    report.truncated = bool(logs.truncated)
+    report.reason = "; ".join(f"{p.name}: {r}" for p, r in logs.truncated.items()) or None
     sender.lateness.fill(report)
     return report
 

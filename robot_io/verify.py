@@ -14,11 +14,10 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass, field
 from itertools import pairwise
-from pathlib import Path
 
 import numpy as np
 
-from robot_io.logs import LogReader
+from robot_io.logs import LogFiles
 from robot_io.messages import DecodeError, Observation, decode
 
 
@@ -54,21 +53,18 @@ class VerifyReport:
 def _episodes(paths, report: VerifyReport) -> tuple[dict, dict]:
     """Observations by (robot, episode), in step order; and the job spec from the metadata."""
     eps: dict[tuple[int, int], dict[int, Observation]] = defaultdict(dict)
-    job_spec: dict = {}
-    for p in sorted(Path(x) for x in paths):
-        reader = LogReader(p)
-        for m in reader:
-            if not m.topic.endswith("/obs") or "/robot/" not in m.topic:
-                continue
-            try:
-                o = decode(Observation, m.data)
-            except DecodeError:
-                report.undecodable += 1
-                continue
-            eps[(o.robot, o.episode)][o.step] = o  # a re-sent step keeps its last copy
-        report.truncated |= reader.truncated
-        job_spec = job_spec or reader.job_spec() or {}
-    return {k: [v[s] for s in sorted(v)] for k, v in sorted(eps.items())}, job_spec
+    logs = LogFiles(paths)
+    for m in logs:
+        if not m.topic.endswith("/obs") or "/robot/" not in m.topic:
+            continue
+        try:
+            o = decode(Observation, m.data)
+        except DecodeError:
+            report.undecodable += 1
+            continue
+        eps[(o.robot, o.episode)][o.step] = o  # a re-sent step keeps its last copy
+    report.truncated = bool(logs.truncated)
+    return {k: [v[s] for s in sorted(v)] for k, v in sorted(eps.items())}, logs.job_spec or {}
 
 
 def verify_logs(paths, task: str | None = None, reward: str | None = None) -> VerifyReport:

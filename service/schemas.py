@@ -15,6 +15,15 @@ def _registered_task(v: str) -> str:
     return v
 
 
+def _builds(build, name: str, v: dict) -> dict:
+    """``v`` if ``build(v)`` accepts its fields; a validation error naming them otherwise."""
+    try:
+        build(v)
+    except TypeError as e:
+        raise ValueError(f"not a {name}: {e}") from None
+    return v
+
+
 class EvalSchedule(BaseModel):
     model_config = ConfigDict(extra="forbid")
     every: int = Field(2_500, ge=0, description="Env steps between evaluations (0: none).")
@@ -36,11 +45,7 @@ class LearnerSpec(BaseModel):
     def _sac_fields(cls, v: dict) -> dict:
         from learners.sac import SACConfig
 
-        try:
-            SACConfig.from_dict(v)
-        except TypeError as e:
-            raise ValueError(f"not a SACConfig: {e}") from None
-        return v
+        return _builds(SACConfig.from_dict, "SACConfig", v)
 
     @field_validator("train")
     @classmethod
@@ -101,11 +106,7 @@ class JobSpecIn(BaseModel):
     def _human_fields(cls, v: dict) -> dict:
         from robot_io.human import HumanConfig
 
-        try:
-            HumanConfig(**v)
-        except TypeError as e:
-            raise ValueError(f"not a HumanConfig: {e}") from None
-        return v
+        return _builds(lambda d: HumanConfig(**d), "HumanConfig", v)
 
 
 class ExportIn(BaseModel):

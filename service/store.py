@@ -52,6 +52,10 @@ class Job(Base):
     result: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     cancel_requested: Mapped[int] = mapped_column(Integer, default=0)
 
+    def mcap_files(self) -> list[Path]:
+        """The job's MCAP logs, in the recorder's (time) order."""
+        return sorted((Path(self.run_dir) / "logs").glob("*.mcap"))
+
 
 class Dataset(Base):
     __tablename__ = "datasets"

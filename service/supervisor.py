@@ -164,7 +164,7 @@ class Supervisor:
         logs = []
         for src in job.spec.get("warm_start", []):
             earlier = self.store.get_job(src)
-            found = sorted((Path(earlier.run_dir) / "logs").glob("*.mcap")) if earlier else []
+            found = earlier.mcap_files() if earlier else []
             if not found:
                 self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
                                       reason=f"warm_start job {src} has no logs any more")  # fmt: skip

@@ -64,7 +64,7 @@ def submit(spec: JobSpecIn, request: Request) -> JobOut:
             raise HTTPException(
                 422, f"warm_start: job {src!r} ran {earlier.spec['task']!r}, not {spec.task!r}"
             )
-        if not list((Path(earlier.run_dir) / "logs").glob("*.mcap")):
+        if not earlier.mcap_files():
             raise HTTPException(422, f"warm_start: job {src!r} has no MCAP logs")
     job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     run_dir = request.app.state.settings.jobs_dir / job_id
@@ -205,8 +205,7 @@ def checkpoint_download(job_id: str, name: str, request: Request) -> StreamingRe
 
 @router.get("/{job_id}/logs")
 def logs(job_id: str, request: Request) -> dict:
-    job = _job(request, job_id)
-    files = sorted((Path(job.run_dir) / "logs").glob("*.mcap"))
+    files = _job(request, job_id).mcap_files()
     return {"job": job_id, "files": [{"name": f.name, "bytes": f.stat().st_size} for f in files]}
 
 
@@ -227,7 +226,7 @@ def export(job_id: str, body: ExportIn, request: Request) -> DatasetOut:
     from service.routers.datasets import _import
 
     job = _job(request, job_id)
-    files = sorted((Path(job.run_dir) / "logs").glob("*.mcap"))
+    files = job.mcap_files()
     if not files:
         raise HTTPException(409, f"job {job_id!r} has no MCAP logs yet")
     settings = request.app.state.settings

@@ -20,6 +20,7 @@ import json
 import secrets
 import uuid
 from pathlib import Path
+from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse
@@ -40,7 +41,7 @@ class PageCommand(BaseModel):
     model_config = ConfigDict(extra="forbid")
     action: list[float] = Field(min_length=1, max_length=32)
     intervene: bool = False
-    event: str | None = None
+    event: Literal["success", "failure", "reset"] | None = None
     takeover: bool = False
     sent_ms: float | None = None
     """The page's clock when sent; echoed back so the page can show its round trip."""
@@ -97,12 +98,13 @@ class _Bridge:
     def __init__(self, session, keys: Keys, robot: int, loop: asyncio.AbstractEventLoop, spec):
         from collections import Counter
 
-        self.keys, self.robot, self.loop, self.spec = keys, robot, loop, spec
+        self.robot, self.loop, self.spec = robot, loop, spec
         self.slices = spec.obs_slices()
         self.client = f"browser-{uuid.uuid4().hex[:6]}"
         self.counters: Counter = Counter()
         self.latest: dict[str, bytes] = {}
         self.wake = asyncio.Event()
+        self._due_pending = False
         self.intervening = False
         self._seq = 0
         self.pub = session.declare_publisher(keys.teleop(robot))
@@ -119,6 +121,10 @@ class _Bridge:
 
         return on_sample
 
+    def _due(self) -> None:
+        self._due_pending = False
+        self.wake.set()
+
     def _arrived(self, kind: str, payload: bytes) -> None:
         self.latest[kind] = payload  # the newest of each kind wins
         self.wake.set()
@@ -132,7 +138,9 @@ class _Bridge:
             now = self.loop.time()
             for kind in ("status", "camera", "obs"):
                 if kind == "obs" and now - last_obs < 1.0 / OBS_HZ:
-                    self.loop.call_later(1.0 / OBS_HZ, self.wake.set)
+                    if not self._due_pending:  # come back when the next one is due, once
+                        self._due_pending = True
+                        self.loop.call_at(last_obs + 1.0 / OBS_HZ, self._due)
                     continue
                 payload = self.latest.pop(kind, None)
                 if payload is None:
@@ -165,8 +173,6 @@ class _Bridge:
             text = await ws.receive_text()
             try:
                 cmd = PageCommand.model_validate_json(text)
-                if cmd.event not in (None, "success", "failure", "reset"):
-                    raise ValueError(f"event must be success, failure or reset, not {cmd.event!r}")
                 n = self.spec.action_dim
                 if len(cmd.action) != n or not all(-1.0 <= x <= 1.0 for x in cmd.action):
                     raise ValueError(f"action must be {n} numbers in [-1, 1]")
