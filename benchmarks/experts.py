@@ -15,14 +15,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--mistakes", type=float, default=0.0, help="share of premature grasps")
     ap.add_argument("--tasks", nargs="+", default=sorted(TASKS))
     args = ap.parse_args()
-    print("| task | episodes | noise | expert success | mean length (steps) | env steps/s |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| task | episodes | noise | mistakes | expert success | mean length (steps) | env steps/s |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for task in args.tasks:
-        rate, length, sps = expert_success(task, args.episodes, args.noise)
+        rate, length, sps = expert_success(task, args.episodes, args.noise, mistakes=args.mistakes)
         print(
-            f"| {task} | {args.episodes} | {args.noise} | {rate:.0%} | {length:.0f} | {sps:.0f} |",
+            f"| {task} | {args.episodes} | {args.noise} | {args.mistakes} | {rate:.0%} | {length:.0f} | {sps:.0f} |",
             flush=True,
         )
 

@@ -139,6 +139,7 @@ def record_demos(
     noise: float = 0.0,
     seed: int = 0,
     reward: Literal["sparse", "dense"] = "sparse",
+    mistakes: float = 0.0,
     cameras: tuple[str, ...] = (),
     keep_failures: bool = False,
     overwrite: bool = False,
@@ -154,6 +155,8 @@ def record_demos(
         noise: std of Gaussian action noise on the arm (varied demos; failures are dropped).
         seed: first episode seed; episode k of the attempts uses ``seed + k``.
         reward: reward written to ``next.reward``.
+        mistakes: probability that an episode has one premature grasp, from which the
+            expert recovers (:class:`demos.experts.ScriptedExpert`).
         cameras: robosuite cameras to store as images (slow on CPU; off by default).
         keep_failures: also keep episodes in which the expert failed.
         overwrite: replace an existing dataset at ``out``.
@@ -174,7 +177,7 @@ def record_demos(
             raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
         shutil.rmtree(out)
     env = make_env(spec, reward=reward, terminate_on_success=True, cameras=cameras)
-    expert = make_expert(env, noise=noise, seed=seed)
+    expert = make_expert(env, noise=noise, seed=seed, mistakes=mistakes)
     skip_empty_image_embedding()
     ds = LeRobotDataset.create(
         repo_id=repo_id or f"local/{spec.name}_demos",

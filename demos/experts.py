@@ -39,22 +39,36 @@ class _Phase:
 
 
 class ScriptedExpert:
-    """Base class: a phase machine with optional Gaussian action noise.
+    """Base class: a phase machine with optional Gaussian action noise and deliberate
+    mistakes.
 
     Args:
         spec: the task.
         noise: std of Gaussian noise added to the arm part of every action.
-        seed: seed of the noise generator.
+        seed: seed of the noise and mistake generator.
+        mistakes: probability that an episode contains one premature grasp: the gripper
+            closes 4-7 cm above the object. Experts that check their grasp (lift) then
+            notice the object is not in the hand, open and grasp again, so the recorded
+            demonstrations also show how to recover from a missed grasp, the state a
+            behaviour-cloned policy most often ends up in (DART, Laskey et al. 2017, makes
+            the same point with injected noise).
     """
 
-    def __init__(self, spec: TaskSpec, noise: float = 0.0, seed: int | None = None):
+    def __init__(
+        self, spec: TaskSpec, noise: float = 0.0, seed: int | None = None, mistakes: float = 0.0
+    ):
         self.spec = spec
         self.noise = noise
+        self.mistakes = mistakes
         self.rng = np.random.default_rng(seed)
         self.reset()
 
     def reset(self) -> None:
         self.phase = _Phase(self.phases[0])
+        self.mistake_dz: float | None = None  # height above the object of a premature grasp
+        self.grasp_at: np.ndarray | None = None  # where that grasp closes (on nothing)
+        if self.mistakes > 0 and self.rng.random() < self.mistakes:
+            self.mistake_dz = float(self.rng.uniform(0.04, 0.07))
 
     phases: tuple[str, ...] = ()
 
@@ -115,13 +129,19 @@ class ScriptedExpert:
             a[:3] = move_toward(eef, target)
             a[5] = self._yaw_action(o["robot0_eef_quat"], obj_quat, np.pi / 2)
             a[6] = OPEN
-            if np.linalg.norm(target - eef) < 0.008 or p.steps > 40:
+            if self.mistake_dz is not None and eef[2] - target[2] < self.mistake_dz:
+                self.mistake_dz = None  # the one mistake of this episode: close too high
+                self.grasp_at = eef.copy()
+                self._goto("grasp")
+            elif np.linalg.norm(target - eef) < 0.008 or p.steps > 40:
                 self._goto("grasp")
             return a
         if p.name == "grasp":
-            a[:3] = move_toward(eef, obj + np.array([0, 0, grasp_dz]))
+            target = obj + np.array([0, 0, grasp_dz]) if self.grasp_at is None else self.grasp_at
+            a[:3] = move_toward(eef, target)
             a[6] = CLOSE
             if p.steps >= 6:
+                self.grasp_at = None
                 self._goto("lift")
             return a
         return None
@@ -133,6 +153,12 @@ class LiftExpert(ScriptedExpert):
     phases = ("approach", "descend", "grasp", "lift")
 
     def _policy(self, o):
+        if (
+            self.phase.name == "lift"
+            and self.phase.steps >= 4
+            and np.linalg.norm(o["gripper_to_cube_pos"]) > 0.03
+        ):
+            self._goto("approach")  # the cube is not in the hand: open and grasp again
         a = self._pick(o, o["cube_pos"], o["cube_quat"])
         if a is not None:
             return a
@@ -187,10 +213,15 @@ class PickPlaceCanExpert(ScriptedExpert):
     phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
 
     def __init__(
-        self, spec: TaskSpec, goal: np.ndarray, noise: float = 0.0, seed: int | None = None
+        self,
+        spec: TaskSpec,
+        goal: np.ndarray,
+        noise: float = 0.0,
+        seed: int | None = None,
+        mistakes: float = 0.0,
     ):
         self.goal = np.asarray(goal, dtype=np.float64)
-        super().__init__(spec, noise, seed)
+        super().__init__(spec, noise, seed, mistakes)
 
     def _policy(self, o):
         a = self._pick(o, o["Can_pos"], None, grasp_dz=0.0)
@@ -221,22 +252,24 @@ class PickPlaceCanExpert(ScriptedExpert):
         return a
 
 
-def make_expert(env, noise: float = 0.0, seed: int | None = None) -> ScriptedExpert:
+def make_expert(
+    env, noise: float = 0.0, seed: int | None = None, mistakes: float = 0.0
+) -> ScriptedExpert:
     """The scripted expert for ``env``'s task (a :class:`robot_io.tasks.TaskEnv`)."""
     name = env.spec.name
     if name == "lift":
-        return LiftExpert(env.spec, noise, seed)
+        return LiftExpert(env.spec, noise, seed, mistakes)
     if name == "stack":
-        return StackExpert(env.spec, noise, seed)
+        return StackExpert(env.spec, noise, seed, mistakes)
     if name == "pick_place_can":
         raw = env.env
         goal = np.array(raw.target_bin_placements[raw.object_id], dtype=np.float64)
-        return PickPlaceCanExpert(env.spec, goal, noise, seed)
+        return PickPlaceCanExpert(env.spec, goal, noise, seed, mistakes)
     raise KeyError(f"no scripted expert for task {name!r}")
 
 
 def expert_success(
-    task: str, episodes: int, noise: float = 0.0, seed0: int = 0
+    task: str, episodes: int, noise: float = 0.0, seed0: int = 0, mistakes: float = 0.0
 ) -> tuple[float, float, float]:
     """Roll the task's expert out on seeds ``seed0 .. seed0 + episodes - 1``.
 
@@ -247,7 +280,7 @@ def expert_success(
     from robot_io.tasks import make_env
 
     env = make_env(task)
-    expert = make_expert(env, noise=noise, seed=seed0)
+    expert = make_expert(env, noise=noise, seed=seed0, mistakes=mistakes)
     wins, steps, t0 = 0, 0, time.perf_counter()
     try:
         for k in range(episodes):

@@ -70,6 +70,14 @@ def demos_record(
     reward: Annotated[
         str, typer.Option(help="sparse or dense (written to next.reward).")
     ] = "sparse",
+    mistakes: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Share of episodes with a premature grasp the expert recovers from.",
+        ),
+    ] = 0.0,
     cameras: Annotated[
         list[str] | None, typer.Option("--camera", help="Also store this camera's images.")
     ] = None,
@@ -95,7 +103,8 @@ def demos_record(
 
     try:
         rep = record_demos(
-            task, episodes, out, noise=noise, seed=seed, reward=reward, cameras=tuple(cameras or ()),
+            task, episodes, out, noise=noise, seed=seed, reward=reward, mistakes=mistakes,
+            cameras=tuple(cameras or ()),
             keep_failures=keep_failures, overwrite=overwrite, progress=progress,
         )  # fmt: skip
     except (UnknownTaskError, FileExistsError, RuntimeError) as e:
