@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import statistics
 import subprocess
 import threading
@@ -118,8 +119,16 @@ class Publisher:
         self.pub.undeclare()
 
 
-def link_loop(steps: int, record: bool, workdir: Path) -> dict:
-    """Robot and actor as `hilserve` processes; returns the actor's own report."""
+def _on_cpu(cpu: int | None):
+    """A ``preexec_fn`` that pins the child to one CPU (None: no pinning)."""
+    if cpu is None or not hasattr(os, "sched_setaffinity") or os.cpu_count() < 2:
+        return None
+    return lambda: os.sched_setaffinity(0, {cpu})
+
+
+def link_loop(steps: int, record: bool, workdir: Path, pin: tuple[int, int] | None = None) -> dict:
+    """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
+    (robot CPU, actor CPU), so neither migrates between cores."""
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
@@ -145,12 +154,15 @@ def link_loop(steps: int, record: bool, workdir: Path) -> dict:
     logdir = workdir / job / "logs"
     try:
         for name in (["recorder/0"] if record else []) + ["robot/0"]:
-            procs.append(
-                subprocess.Popen(cmds[name], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            )
+            cpu = pin[0] if pin and name == "robot/0" else None
+            quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+            procs.append(subprocess.Popen(cmds[name], **quiet, preexec_fn=_on_cpu(cpu)))
             while monitor.state(name) != "alive":
                 time.sleep(0.05)
-        out = subprocess.run(cmds["actor/0"], capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            cmds["actor/0"], capture_output=True, text=True, check=True,
+            preexec_fn=_on_cpu(pin[1] if pin else None),
+        )  # fmt: skip
         report = json.loads(out.stdout[out.stdout.index("{") :])
         time.sleep(0.6)  # one more robot heartbeat, with its counters
         hb = monitor.heartbeat("robot/0")
@@ -271,6 +283,11 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
     ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference")
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="also link rounds with robot and actor pinned: to CPUs 0 and 1, and both to CPU 0",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -293,12 +310,15 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
-        rows = {"bare": [], "link": [], "link+record": []}
-        reports = {"link": [], "link+record": []}
+        variants = [("link", False, None), ("link+record", True, None)]
+        if args.pin:
+            variants += [("link, pinned 0/1", False, (0, 1)), ("link, pinned 0/0", False, (0, 0))]
+        rows = {"bare": [], **{v[0]: [] for v in variants}}
+        reports = {v[0]: [] for v in variants}
         for _ in range(args.rounds):
             rows["bare"].append(bare_loop(args.steps))
-            for name, rec in (("link", False), ("link+record", True)):
-                rep = link_loop(args.steps, rec, args.out)
+            for name, rec, pin in variants:
+                rep = link_loop(args.steps, rec, args.out, pin)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)

@@ -1,6 +1,7 @@
-"""Bare zenoh round trip through a router, Python to Python (the floor under the link's
-per-step cost): an echo process and this one, both clients of a router session opened here,
-1.5 KB payloads, BLOCK congestion control. Compares Python callbacks feeding a queue (what
+"""Bare zenoh round trip, Python to Python (the floor under the link's per-step cost): an
+echo process and this one, 1.5 KB payloads, BLOCK congestion control. Both as clients of a
+router session opened here, then both as peers (connected to the router and, through its
+gossip, directly to each other). Compares Python callbacks feeding a queue (what
 ``robot_io.link.Inbox`` does) with zenoh's ``FifoChannel`` handler read by ``recv()``.
 
     .venv/bin/python -m benchmarks.zenoh_pingpong [--n 3000]
@@ -16,7 +17,7 @@ import time
 import numpy as np
 import zenoh
 
-from robot_io.link import free_port, open_router, open_session
+from robot_io.link import free_port, open_router, open_session, zenoh_config
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -30,8 +31,16 @@ def _subscriber(session, key: str, mode: str):
     return sub, lambda: q.get(timeout=5)
 
 
-def _echo(endpoint: str, mode: str) -> None:
-    s = open_session(endpoint)
+def _open(endpoint: str, peer: bool) -> zenoh.Session:
+    """A client of the router, or a peer that also reaches the other peer directly (zenoh's
+    gossip, through the router, tells each peer where the other listens)."""
+    if not peer:
+        return open_session(endpoint)
+    return zenoh.open(zenoh_config("peer", connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+
+
+def _echo(endpoint: str, mode: str, peer: bool = False) -> None:
+    s = _open(endpoint, peer)
     pub = s.declare_publisher("pp/b", congestion_control=BLOCK)
     _sub, get = _subscriber(s, "pp/a", mode)
     while (m := get()) != b"stop":
@@ -39,12 +48,12 @@ def _echo(endpoint: str, mode: str) -> None:
     s.close()
 
 
-def round_trip(mode: str, n: int) -> dict:
+def round_trip(mode: str, n: int, peer: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(endpoint)
-    p = mp.get_context("spawn").Process(target=_echo, args=(endpoint, mode))
+    p = mp.get_context("spawn").Process(target=_echo, args=(endpoint, mode, peer))
     p.start()
-    s = open_session(endpoint)
+    s = _open(endpoint, peer)
     pub = s.declare_publisher("pp/a", congestion_control=BLOCK)
     _sub, get = _subscriber(s, "pp/b", mode)
     time.sleep(2.0)  # the echo process is up and subscribed
@@ -68,11 +77,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, default=3000)
     args = ap.parse_args()
-    for mode in ("callback", "channel"):
-        r = round_trip(mode, args.n)
-        print(
-            f"{mode:8s} round trip: p50 {r['p50_ms']:.3f} ms, p90 {r['p90_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms"
-        )
+    for peer in (False, True):
+        for mode in ("callback", "channel"):
+            r = round_trip(mode, args.n, peer)
+            link = "peer-to-peer" if peer else "via router"
+            print(
+                f"{link:12s} {mode:8s} round trip: p50 {r['p50_ms']:.3f} ms, "
+                f"p90 {r['p90_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms"
+            )
 
 
 if __name__ == "__main__":
