@@ -35,6 +35,45 @@ ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
     "- LayerNorm critics": ("sac", True, {}, {"layer_norm": False}),
     "+ IBRL BC proposal": ("sac", True, {}, {"bc_proposal": True}),
     "+ 10 critics, subset 2": ("sac", True, {}, {"num_critics": 10, "critic_subset": 2}),
+    "+ success replay": ("sac", True, {"success_to_offline": True}, {}),
+    "+ gripper from BC only": ("sac", True, {}, {"bc_only_dims": (6,)}),
+    "+ gripper BC + success replay + std 0.05 + entropy -7": (
+        "sac",
+        True,
+        {"success_to_offline": True},
+        {"bc_only_dims": (6,), "init_std": 0.05, "target_entropy": -7.0},
+    ),
+    "+ gripper BC + success replay + std 0.05 + entropy -14": (
+        "sac",
+        True,
+        {"success_to_offline": True},
+        {"bc_only_dims": (6,), "init_std": 0.05, "target_entropy": -14.0},
+    ),
+    "+ dense + gripper BC + success replay": (
+        "sac",
+        True,
+        {"reward": "dense", "success_bonus": 33.0, "success_to_offline": True},
+        {"bc_only_dims": (6,)},
+    ),
+    "+ dense + gripper BC + success replay + bc_alpha 0.25": (
+        "sac",
+        True,
+        {"reward": "dense", "success_bonus": 33.0, "success_to_offline": True},
+        {"bc_only_dims": (6,), "bc_alpha": 0.25},
+    ),
+    "+ gripper BC + success replay + bc_alpha 0.1": (
+        "sac",
+        True,
+        {"success_to_offline": True},
+        {"bc_only_dims": (6,), "bc_alpha": 0.1},
+    ),
+    "+ gripper from BC only + success replay": (
+        "sac",
+        True,
+        {"success_to_offline": True},
+        {"bc_only_dims": (6,)},
+    ),
+    "+ dense reward + success bonus": ("sac", True, {"reward": "dense", "success_bonus": 33.0}, {}),
 }
 
 
@@ -140,6 +179,12 @@ def main() -> None:
         "--demos", default=None, help="dataset root (default: record 20 into OUT/demos)"
     )
     ap.add_argument(
+        "--demo-mistakes",
+        type=float,
+        default=0.0,
+        help="share of recorded demos with a premature grasp and its recovery",
+    )
+    ap.add_argument(
         "--scratch-seeds",
         type=int,
         nargs="+",
@@ -158,16 +203,24 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     demos = args.demos or str(out / "demos")
-    if not Path(demos, "meta", "info.json").exists():
-        from demos.dataset import record_demos
+    from demos.dataset import record_demos
 
-        print(record_demos("lift", 20, demos, noise=0.1, seed=0))
+    recipe = {"noise": 0.1, "seed": 0, "mistakes": args.demo_mistakes}
+    if not Path(demos, "meta", "info.json").exists():
+        print(record_demos("lift", 20, demos, **recipe))
+    # The same 20 episodes with robosuite's shaped reward, for the dense-reward methods.
+    dense_demos = str(Path(demos).with_name(Path(demos).name + "_dense"))
+    if (
+        any(m[2].get("reward") == "dense" for m in table.values())
+        and not Path(dense_demos, "meta", "info.json").exists()
+    ):
+        print(record_demos("lift", 20, dense_demos, reward="dense", **recipe))
     jobs = [
         {
             "name": name,
             "method": m,
             "seed": seed,
-            "demos": demos,
+            "demos": dense_demos if m[2].get("reward") == "dense" else demos,
             "steps": args.steps,
             "eval_every": args.eval_every,
             "episodes": args.episodes,

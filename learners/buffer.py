@@ -205,3 +205,27 @@ def add_transition(
     online.add(obs, action, reward, next_obs, done, is_intervention)
     if is_intervention:
         offline.add(obs, action, reward, next_obs, done, is_intervention)
+
+
+class SuccessReplay:
+    """Self-imitation (Oh et al. 2018): holds each running episode's transitions and appends
+    the whole episode to ``offline`` when it ends in success (a terminal transition: the
+    tasks end on success only); an episode cut by the horizon or labelled a failure is
+    dropped. ``key`` names the episode (e.g. ``(actor, episode)``) so that several actors'
+    interleaved episodes stay apart."""
+
+    def __init__(self, offline: ReplayBuffer):
+        self.offline = offline
+        self.pending: dict = {}
+        self.episodes = 0  # successful episodes appended so far
+
+    def add(self, key, obs, action, reward, next_obs, done, truncated, is_intervention) -> None:
+        rows = self.pending.setdefault(key, [])
+        rows.append((obs, action, reward, next_obs, done, is_intervention))
+        if done:
+            del self.pending[key]
+            cols = list(zip(*rows, strict=True))
+            self.offline.extend(*(np.asarray(c) for c in cols))
+            self.episodes += 1
+        elif truncated:
+            del self.pending[key]

@@ -66,6 +66,13 @@ class TanhGaussianActor(_Acts, nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
 
+    @torch.no_grad()
+    def set_std(self, std: float) -> None:
+        """Make the pre-tanh std ``std`` in every state (zero the log-std rows' weights)."""
+        last = self.net[-1]
+        last.weight[self.action_dim :].zero_()
+        last.bias[self.action_dim :].fill_(_log_std_preactivation(std))
+
     def sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Reparameterised sample. Returns (action, log_prob, deterministic action)."""
         mean, log_std = self.dist_params(obs)

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import zenoh
 
-from learners.buffer import MixedSampler, ReplayBuffer
+from learners.buffer import MixedSampler, ReplayBuffer, SuccessReplay
 from learners.checkpoint import export_actor, latest_checkpoint, load_checkpoint, save_checkpoint
 from learners.sac import SAC
 from learners.trainer import TrainConfig, _meta, load_demos
@@ -74,7 +74,7 @@ class Learner:
         spec = self.spec
         self.counters: Counter = Counter({"lost": 0, "duplicates": 0, "transitions": 0})
         self.sac = SAC(spec.obs_dim, spec.action_dim, cfg.sac)
-        demos = load_demos(cfg.demos, cfg.task, cfg.reward)
+        demos = load_demos(cfg.demos, cfg.task, cfg.reward, cfg.success_bonus)
         warm = warm_start(cfg.warm_start, spec) if cfg.warm_start else None
         n_warm = len(warm) if warm is not None else 0
         cap = min(cfg.buffer_capacity, cfg.steps + 1 + n_warm)
@@ -96,6 +96,7 @@ class Learner:
         self.sampler = MixedSampler(
             self.online, self.offline, cfg.sac.batch_size, cfg.sac.offline_ratio
         )
+        self.replay = SuccessReplay(self.offline) if cfg.success_to_offline else None
         self.inbox = Inbox(session, keys.transitions, TransitionBatch, self.counters)
         self.policy_pub = session.declare_publisher(
             keys.policy, congestion_control=zenoh.CongestionControl.BLOCK
@@ -228,7 +229,16 @@ class Learner:
         rew = np.asarray(batch.reward[sl], dtype=np.float32)
         done = np.asarray(batch.terminated[sl], dtype=np.float32)
         inter = np.asarray(batch.is_intervention[sl], dtype=np.float32)
+        if self.cfg.success_bonus:
+            rew = rew + np.float32(self.cfg.success_bonus) * done
         self.online.extend(obs, act, rew, nxt, done, inter)
+        if self.replay is not None:
+            trunc, eps = batch.truncated[sl], batch.episode[sl]
+            for i in range(n):
+                self.replay.add((batch.actor, eps[i]), obs[i], act[i], rew[i], nxt[i],
+                                done[i], trunc[i], inter[i])  # fmt: skip
+            self.counters["success_replay_episodes"] = self.replay.episodes
+            self.counters["offline_size"] = len(self.offline)
         if inter.any():
             m = inter > 0
             self.offline.extend(obs[m], act[m], rew[m], nxt[m], done[m], inter[m])

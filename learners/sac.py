@@ -50,6 +50,12 @@ class SACConfig:
     init_temperature: float = 0.01
     """Initial entropy temperature alpha. 0.01 in HIL-SERL; 1.0 in SB3/RLPD. A large one pulls
     the squashed mean toward 0 (maximal tanh entropy), which opens a demonstrated grasp."""
+    init_std: float | None = None
+    """Initial std of the actor's pre-tanh Gaussian, the same in every state (log-std layer
+    zeroed). None: whatever the random init gives (~0.22 in every dimension). Measured on
+    lift: at 0.22 the behaviour-cloned policy that succeeds in 64% of deterministic
+    evaluations succeeded in 8% of its first 50 stochastic training episodes, so the online
+    buffer filled with failures."""
     target_entropy: float | None = None
     """Entropy target; None = -|A|/2 (HIL-SERL, LeRobot). SAC/SB3/CleanRL use -|A|."""
     backup_entropy: bool = False
@@ -69,6 +75,12 @@ class SACConfig:
     2.5 let the Q term walk the behaviour-cloned actor off the demos (eval success 0.84 -> 0.38
     at 5k env steps, 2 seeds), 0.5 kept it at 0.6-0.9 over 5k steps. 0 disables the BC term
     (plain SAC with RLPD mixing)."""
+    bc_only_dims: tuple[int, ...] = ()
+    """Action dimensions that take no gradient from Q in the actor loss, only from the BC
+    term (and the entropy term). For a gripper whose command only counts by its sign (robosuite's
+    Panda gripper integrates ``sign(a)``), Q is flat in that dimension almost everywhere and
+    its action-gradient is noise; HIL-SERL gives the gripper a separate discrete critic for
+    the same reason. ``(6,)``: the gripper of the OSC tasks. Empty: every dimension follows Q."""
     bc_nll_weight: float = 0.0
     """Weight of the demo-action likelihood in BC pre-training (it also fits the policy's std).
     0: the std is left at its initial ~0.22 (measured: the fitted std of the gripper, which
@@ -98,14 +110,15 @@ class SACConfig:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["hidden"] = list(self.hidden)
+        d["hidden"], d["bc_only_dims"] = list(self.hidden), list(self.bc_only_dims)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> SACConfig:
         d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for k in ("hidden", "bc_only_dims"):
+            if k in d:
+                d[k] = tuple(d[k])
         return cls(**d)
 
 
@@ -158,6 +171,8 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
             loss = bc + sac.cfg.bc_nll_weight * bc_nll(sac.actor, batch.obs[:k], batch.action[:k])
         return loss, logp, bc
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
+    if sac.bc_only_mask is not None:  # these dimensions learn from the BC term alone
+        action = torch.where(sac.bc_only_mask, action.detach(), action)
     q = sac.critic(batch.obs, action, params).mean(dim=0)
     entropy_term = (sac.temperature.detach() * logp).mean()
     k = batch.num_offline
@@ -228,6 +243,8 @@ class SAC:
         self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.hidden, cfg.actor_layer_norm).to(
             device
         )
+        if cfg.init_std is not None:
+            self.actor.set_std(cfg.init_std)
         self.critic = CriticEnsemble(
             obs_dim, action_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
         ).to(device)
@@ -246,6 +263,13 @@ class SAC:
         self.temperature_opt = torch.optim.Adam(
             [self.log_alpha], lr=cfg.temperature_lr, fused=fused
         )
+        self.bc_only_mask: Tensor | None = None
+        if cfg.bc_only_dims:
+            if not all(0 <= d < action_dim for d in cfg.bc_only_dims):
+                raise ValueError(f"bc_only_dims {cfg.bc_only_dims} outside 0..{action_dim - 1}")
+            mask = torch.zeros(1, action_dim, dtype=torch.bool, device=device)
+            mask[0, list(cfg.bc_only_dims)] = True
+            self.bc_only_mask = mask
         self.reference: TanhGaussianActor | None = None  # IBRL's frozen BC proposal
         self._pretrain_opt: torch.optim.Optimizer | None = None
         self._critic_params = list(self.critic.parameters())

@@ -17,7 +17,7 @@ import torch
 
 from demos.dataset import Transitions, load_transitions
 from learners.bc import BC, BCConfig
-from learners.buffer import MixedSampler, ReplayBuffer, add_transition
+from learners.buffer import MixedSampler, ReplayBuffer, SuccessReplay, add_transition
 from learners.checkpoint import export_actor, save_checkpoint
 from learners.networks import TanhGaussianActor
 from learners.sac import SAC, SACConfig
@@ -69,6 +69,14 @@ class TrainConfig:
     """Online env steps during which only the critics learn (the actor keeps its pre-trained
     weights), so Q is calibrated on the policy's own failures before the actor follows it
     (the warm-up of WSRL, Zhou et al. 2024). 0 disables."""
+    success_bonus: float = 0.0
+    """Added to the reward of the step that reaches success (online and in the demos). With
+    dense rewards of at most 1 per step and termination on success, a bonus of at least
+    1 / (1 - gamma) makes finishing worth more than collecting shaped reward forever."""
+    success_to_offline: bool = False
+    """Also append every successful training episode to the offline buffer (self-imitation,
+    Oh et al. 2018): the BC term and the demo half of each batch then cover the policy's own
+    successes, not only the demos."""
     buffer_capacity: int = 1_000_000
     """Online buffer size (SB3/HIL-SERL default)."""
     checkpoint_every: int = 10_000
@@ -151,12 +159,21 @@ def evaluate(
     )
 
 
-def load_demos(paths: list[str], task: str, reward: str) -> Transitions | None:
+def load_demos(
+    paths: list[str], task: str, reward: str, success_bonus: float = 0.0
+) -> Transitions | None:
+    """The demos' transitions with the learner's reward (``TrainConfig.reward`` and
+    ``success_bonus`` on the terminal, i.e. successful, transitions)."""
     parts = [
         load_transitions(p, task, reward="sparse" if reward == "sparse" else "dataset")
         for p in paths
     ]
-    return Transitions.concat(parts) if parts else None
+    if not parts:
+        return None
+    demos = Transitions.concat(parts)
+    if success_bonus:
+        demos.reward = demos.reward + np.float32(success_bonus) * demos.done
+    return demos
 
 
 class _Progress:
@@ -206,7 +223,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> dict:
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     spec = get_task(cfg.task)
     log = MetricsLog(out / "metrics.jsonl")
-    demos = load_demos(cfg.demos, cfg.task, cfg.reward)
+    demos = load_demos(cfg.demos, cfg.task, cfg.reward, cfg.success_bonus)
     eval_env = make_env(spec, reward=cfg.reward, terminate_on_success=True)
     try:
         if cfg.algo == "bc":
@@ -297,6 +314,7 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     episode, ep_seed = 0, train_seed_base(cfg.seed)
     obs = env.reset(seed=ep_seed)
     ep_ret = 0.0
+    replay = SuccessReplay(offline) if cfg.success_to_offline else None
     for step in range(1, cfg.steps + 1):
         t = time.time()
         if step <= cfg.random_steps:
@@ -306,7 +324,10 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
         else:
             action = policy.act(obs, deterministic=False)
         r = env.step(action)
-        add_transition(online, offline, obs, action, r.reward, r.obs, float(r.terminated), False)
+        reward = r.reward + (cfg.success_bonus if r.terminated else 0.0)
+        add_transition(online, offline, obs, action, reward, r.obs, float(r.terminated), False)
+        if replay is not None:
+            replay.add(episode, obs, action, reward, r.obs, r.terminated, r.truncated, False)
         ep_ret += r.reward
         obs = r.obs
         if r.terminated or r.truncated:

@@ -77,3 +77,26 @@ def test_state_dict_round_trip():
     b.load_state_dict(a.state_dict())
     assert (b.pos, b.full) == (a.pos, a.full)
     torch.testing.assert_close(a.storage, b.storage)
+
+
+def test_success_replay_keeps_successful_episodes_whole():
+    """Interleaved episodes of two actors: the one that ends terminally (success) lands in the
+    offline buffer with all its steps in order; the one cut by the horizon never does."""
+    from learners.buffer import SuccessReplay
+
+    offline = ReplayBuffer(100, 3, 2)
+    replay = SuccessReplay(offline)
+    z = np.zeros(2, dtype=np.float32)
+
+    def obs(v):
+        return np.full(3, v, dtype=np.float32)
+
+    for t in range(3):
+        replay.add(("a", 0), obs(t), z, 0.0, obs(t + 1), False, False, False)
+        replay.add(("b", 0), obs(10 + t), z, 0.0, obs(11 + t), False, t == 2, False)
+        assert len(offline) == 0
+    replay.add(("a", 0), obs(3), z, 1.0, obs(4), True, False, False)
+    assert len(offline) == 4 and replay.episodes == 1 and not replay.pending
+    rows = offline.storage[:4]
+    assert rows[:, 0].tolist() == [0, 1, 2, 3]  # obs, in order
+    assert rows[:, offline.layout.reward].tolist() == [0.0, 0.0, 0.0, 1.0]

@@ -70,6 +70,33 @@ def test_intake_counts_gaps_and_duplicates_and_trains_at_the_utd_ratio(link, lif
     learner.close()
 
 
+def test_successful_episodes_are_replayed_offline_with_the_success_bonus(
+    link, lift_demos, tmp_path
+):
+    """``success_to_offline``: an episode that ends terminally goes whole to the offline
+    buffer, one cut by the horizon does not; ``success_bonus`` lands on the terminal reward
+    of demos and of online transitions alike."""
+    c = cfg(lift_demos)
+    c.success_to_offline, c.success_bonus = True, 5.0
+    learner = Learner(link(), Keys("sr"), c, tmp_path, publish_every=10)
+    n_demo = len(learner.offline)
+    demo_rewards = learner.offline.storage[:n_demo, learner.offline.layout.reward]
+    assert set(demo_rewards.tolist()) == {0.0, 6.0}  # sparse 1 + bonus 5 on each demo's end
+    rng = np.random.default_rng(0)
+    b = batch(0, 12, rng)
+    b.is_intervention = [False] * 12
+    b.episode = [0] * 5 + [1] * 4 + [2] * 3  # 0 succeeds, 1 is cut by the horizon, 2 runs on
+    b.terminated[4], b.reward[4] = True, 1.0
+    b.truncated[8] = True
+    learner.ingest(b)
+    assert len(learner.offline) == n_demo + 5
+    assert learner.counters["success_replay_episodes"] == 1
+    online_rewards = learner.online.storage[:12, learner.online.layout.reward].tolist()
+    assert online_rewards[4] == 6.0 and sum(online_rewards) == 6.0
+    assert list(learner.replay.pending) == [(0, 2)]  # episode 2 waits for its end
+    learner.close()
+
+
 def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos, tmp_path):
     keys = Keys("resume")
     watcher = link()

@@ -176,3 +176,29 @@ def test_actor_warmup_leaves_the_actor_alone():
     before = _params(sac.actor)
     sac.update(sampler.sample, update_actor=False)
     assert all(torch.equal(a, b) for a, b in zip(before, sac.actor.parameters(), strict=True))
+
+
+def test_bc_only_dims_take_no_gradient_from_q():
+    """With ``bc_only_dims`` the actor's Q term cannot move those action dimensions: the
+    gradient of Q alone (no BC, no entropy) on the rows of the output layer that produce the
+    gripper's mean is exactly zero, while the other dimensions' rows get gradient."""
+    from learners.sac import actor_loss
+
+    batch = _sampler().sample()
+    grads = {}
+    for dims in ((), (6,)):
+        torch.manual_seed(0)
+        sac = SAC(OBS, ACT, SACConfig(bc_alpha=0.0, bc_only_dims=dims))
+        with torch.no_grad():
+            sac.log_alpha.fill_(-1e9)  # temperature 0: the loss is -Q alone
+        loss, _, _ = actor_loss(sac, batch)
+        loss.backward()
+        head = sac.actor.net[-1].weight.grad  # rows: ACT means, then ACT log-stds
+        grads[dims] = head[:ACT].abs().sum(dim=1)
+    assert (grads[()] > 0).all()
+    assert grads[(6,)][6] == 0 and (grads[(6,)][:6] > 0).all()
+
+
+def test_bc_only_dims_are_checked():
+    with pytest.raises(ValueError, match="bc_only_dims"):
+        SAC(OBS, ACT, SACConfig(bc_only_dims=(7,)))
