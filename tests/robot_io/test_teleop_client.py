@@ -38,8 +38,8 @@ def test_keys_in_a_terminal_move_the_arm():
     rs, asess, ssess = open_session(endpoint), open_session(endpoint), open_session(endpoint)
     env = make_env("lift")
     server = RobotServer(rs, keys, env)
-    stop = threading.Event()
-    threading.Thread(target=server.run, args=(stop,), daemon=True).start()
+    stop, stop_robot = threading.Event(), threading.Event()  # the actor stops first
+    threading.Thread(target=server.run, args=(stop_robot,), daemon=True).start()
     sink = Inbox(ssess, keys.transitions, TransitionBatch)
     cfg = ActorConfig(steps=1_000_000, eval_episodes=0, final_eval_episodes=0,
                       eval_at_start=False, wait_for_policy=False, batch_size=8)  # fmt: skip
@@ -81,6 +81,7 @@ def test_keys_in_a_terminal_move_the_arm():
         os.close(master)
         stop.set()
         ath.join(10)
+        stop_robot.set()
         actor.close()
         server.close()
         sink.close()
