@@ -135,10 +135,10 @@ class ResidualActor(_Acts, nn.Module):
         self.obs_dim, self.action_dim = base.obs_dim, base.action_dim
         self.residual = TanhGaussianActor(base.obs_dim, base.action_dim, hidden)
         last = self.residual.net[-1]
-        with torch.no_grad():
-            last.weight.zero_()
+        with torch.no_grad():  # the mean rows: a correction of exactly zero
+            last.weight[: self.action_dim].zero_()
             last.bias[: self.action_dim].zero_()
-            last.bias[self.action_dim :].fill_(_log_std_preactivation(init_std))
+        self.residual.set_std(init_std)
 
     def sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         r, logp, r_det = self.residual.sample(obs)
