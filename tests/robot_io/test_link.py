@@ -120,7 +120,9 @@ def test_realtime_pacing_holds_the_last_command_at_the_control_rate(router, robo
         seen = []
         while time.monotonic() - t0 < 1.0:
             o = rc.obs_in.get(timeout=0.5)
-            if o is not None:
+            # step 0 is the published copy of the reset reply: it travels apart from the
+            # reply and can land after reset() drained the inbox; it executed no action
+            if o is not None and o.step > 0:
                 seen.append(o)
         # 20 Hz without any command: the arm steps anyway, holding the zero action
         assert 15 <= len(seen) <= 22, len(seen)
