@@ -46,6 +46,56 @@ def hilserve_update(**cfg) -> callable:
     return lambda: sac.update(sampler.sample, metrics=False)
 
 
+def matmul_floor() -> callable:
+    """The ceiling: the matrix products and ReLUs of one UTD-1 update (no clipped-min,
+    losses, tanh-Gaussian maths, optimizer or Polyak step), in the update's own order and
+    shapes - what an update would cost if everything else were free."""
+    e, b, h, o = 2, BATCH, HIDDEN[0], OBS
+    i = o + ACT
+    r = torch.randn
+    w0, w1, w2 = r(e, i, h), r(e, h, h), r(e, h, 1)  # critic ensemble
+    t0, t1, t2 = r(e, i, h), r(e, h, h), r(e, h, 1)  # its target
+    a0, a1, a2 = r(h, o), r(h, h), r(2 * ACT, h)  # actor (nn.Linear layout)
+    obs, next_obs, x = r(b, o), r(b, o), r(b, i)
+    relu_bwd = torch.ops.aten.threshold_backward
+
+    def critic(x, w0, w1, w2):
+        h1 = torch.matmul(x, w0).relu_()
+        h2 = torch.bmm(h1, w1).relu_()
+        return h1, h2, torch.bmm(h2, w2)
+
+    def actor(o):
+        h1 = torch.mm(o, a0.t()).relu_()
+        h2 = torch.mm(h1, a1.t()).relu_()
+        return h1, h2, torch.mm(h2, a2.t())
+
+    def update():
+        # critic step: target actions, target Q, Q, backward with weight gradients
+        actor(next_obs)
+        critic(x, t0, t1, t2)
+        h1, h2, q = critic(x, w0, w1, w2)
+        g = torch.randn_like(q)
+        torch.bmm(h2.mT, g)
+        gz2 = relu_bwd(g * w2.mT, h2, 0)
+        torch.bmm(h1.mT, gz2)
+        gz1 = relu_bwd(torch.bmm(gz2, w1.mT), h1, 0)
+        torch.matmul(x.mT, gz1)
+        # actor step: actions, Q through detached critics back to the action, actor backward
+        ah1, ah2, out = actor(obs)
+        h1, h2, q = critic(x, w0, w1, w2)
+        gz2 = relu_bwd(g * w2.mT, h2, 0)
+        gz1 = relu_bwd(torch.bmm(gz2, w1.mT), h1, 0)
+        torch.matmul(gz1, w0[:, o:].mT)
+        go = torch.randn_like(out)
+        torch.mm(go.t(), ah2)
+        gz = relu_bwd(torch.mm(go, a2), ah2, 0)
+        torch.mm(gz.t(), ah1)
+        gz = relu_bwd(torch.mm(gz, a1), ah1, 0)
+        torch.mm(gz.t(), obs)
+
+    return update
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--rounds", type=int, default=5)
@@ -61,6 +111,7 @@ def main() -> None:
         "hilserve bf16 autocast (no LN)": hilserve_update(
             layer_norm=False, bc_alpha=0.0, precision="bf16"
         ),
+        "ceiling: the update's matmuls alone": matmul_floor(),
     }
     res = side_by_side(contenders, "stable-baselines3 SAC.train", args.rounds, args.seconds)
     print_table(

@@ -225,12 +225,13 @@ class CriticEnsemble(nn.Module):
         """
         w, b, g, s = params if params is not None else self.param_groups()
         x = torch.cat([obs, action], dim=-1)
-        # First layer: (B, in) @ (E, in, h) broadcasts to (E, B, h) without copying x E times.
-        h = torch.matmul(x, w[0]) + b[0]
+        # Every layer is one baddbmm; the input is shared by the members through a stride-0
+        # expand, not copied. (torch.matmul's broadcasting of (B, in) @ (E, in, h) copies
+        # (E, B, h) tensors in forward and backward: measured, 3 copies per SAC update.)
+        h = x.expand(self.num_members, *x.shape) if x.dim() == 2 else x
         last = len(w) - 1
         for i in range(last + 1):
-            if i > 0:
-                h = torch.baddbmm(b[i], h, w[i])
+            h = torch.baddbmm(b[i], h, w[i])
             if i < last:
                 if self.layer_norm:
                     h = F.layer_norm(h, h.shape[-1:]) * g[i] + s[i]
