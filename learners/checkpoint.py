@@ -113,3 +113,47 @@ def load_actor(path: str | Path) -> tuple[TanhGaussianActor | ResidualActor, dic
     actor.load_state_dict(load_file(str(path / "actor.safetensors")))
     actor.eval()
     return actor, meta
+
+
+class BestPolicy:
+    """Keeps ``<out>/policy_best/``: the exported actor of the best evaluation so far.
+
+    "Best" is the highest success rate, ties broken by the shorter mean episode (the faster
+    policy). The export is replaced atomically (written beside, then renamed), so a reader
+    never sees a half-written one. The score it was chosen by is in ``policy.json`` under
+    ``selected_by``: chosen on the evaluation seeds, it is an optimistic estimate of that
+    policy; re-evaluate it on other seeds (``hilserve eval --seed-base``) for an unbiased one.
+    """
+
+    def __init__(self, out: str | Path):
+        self.path = Path(out) / "policy_best"
+        self.best: dict | None = None
+
+    @staticmethod
+    def _key(row: dict) -> tuple[float, float]:
+        return (row["success_rate"], -row.get("mean_length", 0.0))
+
+    def offer(self, row: dict, meta: dict, actor=None, weights: bytes | None = None) -> bool:
+        """Export ``actor`` (or its safetensors ``weights`` and ``meta["actor"]`` config)
+        when the evaluation ``row`` beats the best so far. Returns whether it did."""
+        if self.best is not None and self._key(row) <= self._key(self.best):
+            return False
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        selected = {k: row.get(k) for k in ("step", "success_rate", "mean_length", "episodes")}
+        meta = {**meta, "selected_by": {**selected, "policy_version": row.get("policy_version")}}
+        if actor is not None:
+            export_actor(actor, tmp, meta)
+        else:
+            tmp.mkdir(parents=True)
+            (tmp / "actor.safetensors").write_bytes(weights)
+            (tmp / "policy.json").write_text(json.dumps(meta, indent=2))
+        old = self.path.with_name(self.path.name + ".old")
+        if self.path.exists():
+            os.replace(self.path, old)
+        os.replace(tmp, self.path)
+        if old.exists():
+            shutil.rmtree(old)
+        self.best = dict(row)
+        return True

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 import time
@@ -27,12 +28,21 @@ import torch
 import zenoh
 
 from learners.buffer import MixedSampler, ReplayBuffer, SuccessReplay
-from learners.checkpoint import export_actor, latest_checkpoint, load_checkpoint, save_checkpoint
+from learners.checkpoint import (
+    BestPolicy,
+    export_actor,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from learners.sac import SAC
 from learners.trainer import TrainConfig, _meta, load_demos
 from robot_io.link import Inbox, Keys, Presence
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
 from robot_io.tasks import get_task
+
+RECENT_VERSIONS = 32
+"""Published versions whose weights the learner keeps for ``policy_best/`` (~290 KB each)."""
 
 
 def warm_start(paths: list[str], spec):
@@ -108,6 +118,11 @@ class Learner:
         self.queries: queue.Queue = queue.Queue()
         self._qbl = session.declare_queryable(keys.policy, self.queries.put)
         self._payload: bytes | None = None
+        # the actors' evaluations name the version they ran: the recent versions' weights are
+        # kept so the best evaluated one can be exported (policy_best/)
+        self.best = BestPolicy(self.out)
+        self._recent: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self.evals = Inbox(session, keys.metrics("actor"), Metrics, self.counters)
         self.presence = Presence(session, keys, "learner", 0, counters=self.counters)
         self.version = 0
         self.updates = 0
@@ -172,11 +187,15 @@ class Learner:
         if new_version:
             self.version += 1
         self._seq += 1
+        data = actor_bytes(self.sac.actor)
+        self._recent[self.version] = data
+        while len(self._recent) > RECENT_VERSIONS:
+            self._recent.popitem(last=False)
         msg = PolicyWeights(
             seq=self._seq,
             version=self.version,
             config=self.sac.actor.config(),
-            data=actor_bytes(self.sac.actor),
+            data=data,
             updates=self.updates,
             transitions_seen=self.transitions,
             caught_up=self.due() <= 0,
@@ -199,6 +218,18 @@ class Learner:
             else:
                 q.reply_err(b"no weights yet: the learner is pre-training")
             q.drop()
+
+    def take_evals(self) -> None:
+        """Export the weights of the best version the actors have evaluated so far."""
+        for m in self.evals.drain():
+            v = m.values.get("policy_version")
+            if m.row != "eval" or not isinstance(v, int) or v not in self._recent:
+                continue
+            row = {**m.values, "step": m.step}
+            meta = _meta(self.cfg, m.step, algo="sac", version=v)
+            meta["actor"] = self.sac.actor.config()
+            if self.best.offer(row, meta, weights=self._recent[v]):
+                self.counters["best_exports"] += 1
 
     def metrics(self, row: str, **values) -> None:
         self._seq += 1
@@ -277,6 +308,7 @@ class Learner:
         while not stop.is_set():
             self.presence.beat()
             self.serve_queries()
+            self.take_evals()
             for b in self.inbox.drain():
                 self.ingest(b)
             if self.due() <= 0:
@@ -312,6 +344,7 @@ class Learner:
                 self.checkpoint()
 
     def finish(self) -> None:
+        self.take_evals()
         self.checkpoint()
         meta = _meta(self.cfg, self.transitions, algo="sac", version=self.version)
         export_actor(self.sac.actor, self.out / "policy", meta)
@@ -321,6 +354,7 @@ class Learner:
         self.serve_queries()
         self._qbl.undeclare()
         self.inbox.close()
+        self.evals.close()
         self.policy_pub.undeclare()
         self.metrics_pub.undeclare()
 

@@ -18,7 +18,7 @@ import torch
 from demos.dataset import Transitions, load_transitions
 from learners.bc import BC, BCConfig
 from learners.buffer import MixedSampler, ReplayBuffer, SuccessReplay, add_transition
-from learners.checkpoint import export_actor, save_checkpoint
+from learners.checkpoint import BestPolicy, export_actor, save_checkpoint
 from learners.networks import TanhGaussianActor
 from learners.sac import SAC, SACConfig
 from robot_io.tasks import (
@@ -255,6 +255,7 @@ def _train_bc(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     t0 = time.time()
     bar = _Progress(cfg.steps, f"bc {spec.name}", progress)
     evals = []
+    best = BestPolicy(out)
     for step in range(1, cfg.steps + 1):
         stats = bc.update(buf.sample(cfg.bc.batch_size))
         bar.update(1, loss=f"{stats['bc_loss']:.4f}")
@@ -264,13 +265,19 @@ def _train_bc(cfg, spec, demos, eval_env, log, out, progress) -> dict:
         if last or (cfg.eval_every and step % cfg.eval_every == 0):
             n = cfg.final_eval_episodes if last else cfg.eval_episodes
             evals.append(_eval_row(log, step, evaluate(bc.actor, eval_env, n), t0))
+            best.offer(evals[-1], _meta(cfg, step, algo="bc"), actor=bc.actor)
     bar.close()
     meta = _meta(cfg, cfg.steps, algo="bc")
     save_checkpoint(
         out / "checkpoints", f"step_{cfg.steps:07d}", {"actor": bc.actor.state_dict()}, meta
     )
     export_actor(bc.actor, out / "policy", meta)
-    return {"algo": "bc", "final_eval": evals[-1], "wall_s": time.time() - t0}
+    return {
+        "algo": "bc",
+        "final_eval": evals[-1],
+        "best_eval": best.best,
+        "wall_s": time.time() - t0,
+    }
 
 
 def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
@@ -288,12 +295,14 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     t0 = time.time()
     timers = {"env_s": 0.0, "update_s": 0.0, "eval_s": 0.0, "pretrain_s": 0.0}
     evals: list[dict] = []
+    best = BestPolicy(out)
 
     def run_eval(step: int, episodes: int) -> None:
         t = time.time()
         res = evaluate(policy, eval_env, episodes)
         timers["eval_s"] += time.time() - t
         evals.append(_eval_row(log, step, res, t0, **timers))
+        best.offer(evals[-1], _meta(cfg, step, algo="sac"), actor=sac.actor)
 
     if len(offline) and cfg.pretrain_steps:
         t = time.time()
@@ -363,6 +372,7 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
         "algo": "sac",
         "final_eval": evals[-1],
         "steps_to_90": steps_to_threshold(evals, 0.9),
+        "best_eval": best.best,
         "wall_s": time.time() - t0,
         **timers,
     }

@@ -180,11 +180,19 @@ def evaluate_cmd(
     policy: Annotated[Path, typer.Argument(help="Exported policy directory (run/policy).")],
     episodes: Annotated[int, typer.Option(min=1)] = 50,
     task: Annotated[str | None, typer.Option(help="Task (default: the policy's own).")] = None,
+    seed_base: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="First episode seed (default: the seeds training evaluates on; pick another "
+            "to re-check a policy_best/ that those evaluations selected).",
+        ),
+    ] = None,
 ) -> None:
     """Evaluate an exported policy deterministically."""
     from learners.checkpoint import load_actor
     from learners.trainer import evaluate
-    from robot_io.tasks import get_task, make_env
+    from robot_io.tasks import EVAL_SEED_BASE, get_task, make_env
 
     actor, meta = load_actor(policy)
     spec = get_task(task or meta["task"]["name"])
@@ -193,7 +201,7 @@ def evaluate_cmd(
             f"policy is for obs {actor.obs_dim}/action {actor.action_dim}; {spec.name} has {spec.obs_dim}/{spec.action_dim}"
         )
     env = make_env(spec)
-    res = evaluate(actor, env, episodes)
+    res = evaluate(actor, env, episodes, EVAL_SEED_BASE if seed_base is None else seed_base)
     console.print_json(json.dumps(res.to_dict()))
 
 

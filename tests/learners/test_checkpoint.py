@@ -2,12 +2,15 @@ import numpy as np
 import torch
 
 from learners.checkpoint import (
+    BestPolicy,
     export_actor,
     latest_checkpoint,
     load_actor,
     load_checkpoint,
     save_checkpoint,
 )
+from learners.networks import TanhGaussianActor
+from learners.process import actor_bytes
 from learners.sac import SAC, SACConfig
 from tests.learners.test_sac import ACT, OBS, _sampler
 
@@ -92,3 +95,29 @@ def test_residual_actor_checkpoint_and_export_round_trip(tmp_path):
     o = np.random.default_rng(1).normal(size=OBS).astype(np.float32)
     np.testing.assert_array_equal(fresh.actor.act(o), sac.actor.act(o))
     np.testing.assert_array_equal(exported.act(o), sac.actor.act(o))
+
+
+def test_best_policy_keeps_the_best_evaluation_and_replaces_it_atomically(tmp_path):
+    torch.manual_seed(0)
+    actors = [TanhGaussianActor(OBS, ACT, (16, 16)) for _ in range(4)]
+    best = BestPolicy(tmp_path)
+    offers = [  # (success, mean length) -> exported?
+        ((0.5, 40.0), True),
+        ((0.4, 20.0), False),  # lower success
+        ((0.5, 40.0), False),  # a tie is not better
+        ((0.5, 30.0), True),  # same success, shorter episodes
+    ]
+    for step, (((rate, length), exported), actor) in enumerate(zip(offers, actors, strict=True)):
+        row = {"step": step, "success_rate": rate, "mean_length": length, "episodes": 10}
+        assert best.offer(row, {"task": "t"}, actor=actor) is exported
+    loaded, meta = load_actor(tmp_path / "policy_best")
+    assert meta["selected_by"]["step"] == 3 and meta["selected_by"]["mean_length"] == 30.0
+    obs = torch.randn(5, OBS)
+    assert torch.equal(loaded(obs), actors[3](obs))
+    # from safetensors bytes (what the learner process keeps per published version)
+    row = {"step": 9, "success_rate": 0.9, "mean_length": 30.0, "episodes": 10}
+    meta = {"task": "t", "actor": actors[1].config()}
+    assert best.offer(row, meta, weights=actor_bytes(actors[1]))
+    loaded, _ = load_actor(tmp_path / "policy_best")
+    assert torch.equal(loaded(obs), actors[1](obs))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy_best"]

@@ -6,14 +6,16 @@ import threading
 import time
 
 import numpy as np
+import torch
 from zenoh import CongestionControl
 
+from learners.checkpoint import load_actor
 from learners.process import Learner
 from learners.sac import SACConfig
 from learners.trainer import TrainConfig
 from robot_io.actor import load_policy
 from robot_io.link import Inbox, Keys
-from robot_io.messages import PolicyWeights, TransitionBatch, encode, floats
+from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode, floats
 
 
 def cfg(demos):
@@ -141,3 +143,36 @@ def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos
     weights.close()
     # the actor ships its transitions as lists of exact floats
     assert floats(np.float32([0.1]))[0] == float(np.float32(0.1))
+
+
+def test_the_best_evaluated_version_is_exported_as_policy_best(link, lift_demos, tmp_path):
+    """The actors' evaluations name the version they ran; the learner exports that version's
+    weights (not its current ones) when it beats the best so far. Unknown versions are
+    skipped."""
+    keys = Keys("best")
+    learner = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
+    sent = {}
+    for _ in range(3):  # versions 1, 2, 3, each with different weights
+        with torch.no_grad():
+            for p in learner.sac.actor.parameters():
+                p.add_(0.1)
+        learner.publish()
+        sent[learner.version] = {k: v.clone() for k, v in learner.sac.actor.state_dict().items()}
+    actor_side = link()
+    pub = actor_side.declare_publisher(keys.metrics("actor"))
+    wait(lambda: pub.matching_status.matching)
+    rows = [(2, 0.6, 40.0), (3, 0.4, 30.0), (99, 1.0, 20.0), (1, 0.6, 45.0)]
+    for seq, (version, rate, length) in enumerate(rows, 1):
+        values = {"success_rate": rate, "mean_length": length, "episodes": 10}
+        msg = Metrics(seq=seq, role="actor", row="eval", step=100 * seq,
+                      values={**values, "policy_version": version})  # fmt: skip
+        pub.put(encode(msg))
+    wait(lambda: learner.evals.q.qsize() == len(rows))
+    learner.take_evals()
+    actor, meta = load_actor(tmp_path / "policy_best")
+    assert meta["selected_by"]["policy_version"] == 2
+    assert meta["selected_by"]["success_rate"] == 0.6 and meta["selected_by"]["step"] == 100
+    for k, v in actor.state_dict().items():
+        assert torch.equal(v, sent[2][k])
+    assert learner.counters["best_exports"] == 1
+    learner.close()

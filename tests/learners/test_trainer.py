@@ -40,6 +40,15 @@ def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift
     )
     actor, meta = load_actor(tmp_path / "policy")
     assert meta["task"]["name"] == "lift" and actor.obs_dim == 42
+    # policy_best/: the actor of the best evaluation, with the score that chose it
+    _, best = load_actor(tmp_path / "policy_best")
+    top = max(evals, key=lambda e: (e["success_rate"], -e["mean_length"]))
+    assert (
+        best["selected_by"]["success_rate"]
+        == top["success_rate"]
+        == summary["best_eval"]["success_rate"]
+    )
+    assert best["selected_by"]["step"] == top["step"]
 
 
 def test_bc_learns_the_demos(tmp_path, lift_demos):

@@ -38,6 +38,9 @@ def test_record_then_train_end_to_end(recorded, tmp_path):
     assert (run / "metrics.jsonl").exists() and (run / "learning_curve.png").exists()
     p = _run("eval", str(run / "policy"), "--episodes", "1")
     assert json.loads(p.stdout)["episodes"] == 1
+    # the best evaluation's policy, re-checked on seeds the training evaluations did not use
+    p = _run("eval", str(run / "policy_best"), "--episodes", "1", "--seed-base", "5000000")
+    assert json.loads(p.stdout)["episodes"] == 1
 
 
 def _write_cfg(tmp_path):

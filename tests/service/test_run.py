@@ -130,6 +130,10 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
     evals = [r for r in rows if r["kind"] == "eval"]
     assert evals and evals[-1]["episodes"] == 2
     assert any(r["kind"] == "episode" for r in rows)
+    # the learner exported the weights of the best version the actor evaluated
+    best = json.loads((run / "policy_best" / "policy.json").read_text())["selected_by"]
+    assert (best["step"], best["success_rate"]) in {(e["step"], e["success_rate"]) for e in evals}
+    assert hb["learner/0"]["best_exports"] >= 1
 
 
 @pytest.mark.parametrize("victim", ["actor/0"])
