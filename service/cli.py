@@ -843,7 +843,7 @@ def demo(
             jobs_watch(job["id"], url)
         finally:
             console.print(
-                f"job files: {data_dir / 'jobs' / job['id']} (logs/*.mcap, metrics.jsonl, learning_curve.png, policy/)"
+                f"job files: {data_dir / 'jobs' / job['id']} (logs/*.mcap, metrics.jsonl, learning_curve.png, policy/, policy_best/)"
             )
     finally:
         proc.send_signal(2)

@@ -187,18 +187,23 @@ def checkpoints(job_id: str, request: Request) -> dict:
                           "transitions": meta.get("transitions")})  # fmt: skip
     latest = (root / "latest").resolve().name if (root / "latest").exists() else None
     policy = (Path(job.run_dir) / "policy" / "policy.json").exists()
-    return {"job": job_id, "checkpoints": items, "latest": latest, "policy": policy}
+    best_json = Path(job.run_dir) / "policy_best" / "policy.json"
+    best = json.loads(best_json.read_text()).get("selected_by") if best_json.exists() else None
+    return {"job": job_id, "checkpoints": items, "latest": latest, "policy": policy,
+            "policy_best": best}  # fmt: skip
 
 
 @router.get("/{job_id}/checkpoints/{name}")
 def checkpoint_download(job_id: str, name: str, request: Request) -> StreamingResponse:
     job = _job(request, job_id)
     root = Path(job.run_dir)
-    path = root / "policy" if name == "policy" else root / "checkpoints" / name
+    exports = ("policy", "policy_best")
+    path = root / name if name in exports else root / "checkpoints" / name
     if "/" in name or name.startswith(".") or not path.is_dir():
         raise HTTPException(
             404,
-            f"no checkpoint {name!r} (GET .../checkpoints lists them; 'policy' is the exported actor)",
+            f"no checkpoint {name!r} (GET .../checkpoints lists them; 'policy' is the exported "
+            "actor, 'policy_best' the actor of the best evaluation)",
         )
     return _tar(path.resolve())
 

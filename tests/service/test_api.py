@@ -128,6 +128,10 @@ def test_a_job_runs_to_success_and_another_is_cancelled(service, lift_demos):
         assert ck["latest"] and ck["policy"]
         tar = c.get(f"/v1/jobs/{job['id']}/checkpoints/policy")
         assert tar.status_code == 200 and tar.content[:2] == b"\x1f\x8b"
+        evals = {(r["step"], r["success_rate"]) for r in rows}
+        assert (ck["policy_best"]["step"], ck["policy_best"]["success_rate"]) in evals
+        tar = c.get(f"/v1/jobs/{job['id']}/checkpoints/policy_best")
+        assert tar.status_code == 200 and tar.content[:2] == b"\x1f\x8b"
         logs = c.get(f"/v1/jobs/{job['id']}/logs").json()["files"]
         mcap = c.get(f"/v1/jobs/{job['id']}/logs/{logs[0]['name']}")
         assert mcap.content[:5] == b"\x89MCAP"
