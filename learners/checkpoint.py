@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load, load_file, save_file
 
 from learners.networks import ResidualActor, TanhGaussianActor, build_actor
 
@@ -143,12 +143,10 @@ class BestPolicy:
             shutil.rmtree(tmp)
         selected = {k: row.get(k) for k in ("step", "success_rate", "mean_length", "episodes")}
         meta = {**meta, "selected_by": {**selected, "policy_version": row.get("policy_version")}}
-        if actor is not None:
-            export_actor(actor, tmp, meta)
-        else:
-            tmp.mkdir(parents=True)
-            (tmp / "actor.safetensors").write_bytes(weights)
-            (tmp / "policy.json").write_text(json.dumps(meta, indent=2))
+        if actor is None:
+            actor = build_actor(meta["actor"])
+            actor.load_state_dict(load(weights))
+        export_actor(actor, tmp, meta)
         old = self.path.with_name(self.path.name + ".old")
         if self.path.exists():
             os.replace(self.path, old)
