@@ -59,8 +59,10 @@ def matmul_floor() -> callable:
     obs, next_obs, x = r(b, o), r(b, o), r(b, i)
     relu_bwd = torch.ops.aten.threshold_backward
 
+    xe = x.expand(e, *x.shape)  # the members share the input, as in CriticEnsemble
+
     def critic(x, w0, w1, w2):
-        h1 = torch.matmul(x, w0).relu_()
+        h1 = torch.bmm(x, w0).relu_()
         h2 = torch.bmm(h1, w1).relu_()
         return h1, h2, torch.bmm(h2, w2)
 
@@ -72,17 +74,17 @@ def matmul_floor() -> callable:
     def update():
         # critic step: target actions, target Q, Q, backward with weight gradients
         actor(next_obs)
-        critic(x, t0, t1, t2)
-        h1, h2, q = critic(x, w0, w1, w2)
+        critic(xe, t0, t1, t2)
+        h1, h2, q = critic(xe, w0, w1, w2)
         g = torch.randn_like(q)
         torch.bmm(h2.mT, g)
         gz2 = relu_bwd(g * w2.mT, h2, 0)
         torch.bmm(h1.mT, gz2)
         gz1 = relu_bwd(torch.bmm(gz2, w1.mT), h1, 0)
-        torch.matmul(x.mT, gz1)
+        torch.bmm(xe.mT, gz1)
         # actor step: actions, Q through detached critics back to the action, actor backward
         ah1, ah2, out = actor(obs)
-        h1, h2, q = critic(x, w0, w1, w2)
+        h1, h2, q = critic(xe, w0, w1, w2)
         gz2 = relu_bwd(g * w2.mT, h2, 0)
         gz1 = relu_bwd(torch.bmm(gz2, w1.mT), h1, 0)
         torch.matmul(gz1, w0[:, o:].mT)
