@@ -2,10 +2,16 @@
 
 Robot and actor run as ``hilserve`` processes (as in a job); this process publishes the
 policy weights (stand-in learner) and, as the human, a teleop command with a unique action
-at random phases relative to the robot's control slots, while intervening. The latency of a command is the time from its publication to
-the arrival here of the first observation whose executed action is that command's (so it
-includes the observation's own trip back: an upper bound). Both pacings: ``realtime`` (a
-real arm at 20 Hz: the target is one control period, 50 ms) and ``lockstep``.
+at random phases relative to the robot's control slots, while intervening. Two latencies per
+command, both from its first publication:
+
+- *executed*: until the robot began executing it (the ``cmd_applied_ns`` stamp of the first
+  observation whose executed action is that command's; same machine, same clock);
+- *observed*: until that observation arrived back here (it adds the rest of the step and the
+  trip back: an upper bound of what a person sees).
+
+Both pacings: ``realtime`` (a real arm at 20 Hz: the target is one control period, 50 ms)
+and ``lockstep``.
 
     .venv/bin/python -m benchmarks.teleop_latency [--commands 100]
 """
@@ -48,6 +54,7 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
     obs_in = Inbox(router, keys.obs(0), Observation)
     tele = router.declare_publisher(keys.teleop(0))
     lat: list[float] = []
+    applied: list[float] = []
     rng = np.random.default_rng(0)
     try:
         for name in ("robot/0", "actor/0"):
@@ -59,6 +66,7 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
             action = [value, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
             time.sleep(rng.uniform(0, 0.05))  # a person's key press has no phase with the robot
             obs_in.drain()
+            sent_ns = time.time_ns()
             sent = time.perf_counter()
             t_end = sent + 0.2
             got = None
@@ -69,6 +77,7 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
                 while o is not None and got is None:
                     if o.action is not None and abs(o.action[0] - value) < 1e-6:
                         got = time.perf_counter() - sent
+                        applied.append((o.cmd_applied_ns - sent_ns) / 1e9)
                     o = obs_in.get(timeout=0) if got is None else None
                 if got is not None:
                     break
@@ -85,14 +94,21 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
         pub_w.close()
         monitor.close()
         router.close()
-    a = np.asarray(lat) * 1e3
+
+    def stats(xs: list[float], name: str) -> dict:
+        a = np.asarray(xs) * 1e3
+        return {
+            f"{name}_p50_ms": float(np.percentile(a, 50)) if len(a) else None,
+            f"{name}_p99_ms": float(np.percentile(a, 99)) if len(a) else None,
+            f"{name}_max_ms": float(a.max()) if len(a) else None,
+        }
+
     return {
         "pacing": pacing,
         "commands": commands,
         "executed": len(lat),
-        "p50_ms": float(np.percentile(a, 50)) if len(a) else None,
-        "p99_ms": float(np.percentile(a, 99)) if len(a) else None,
-        "max_ms": float(a.max()) if len(a) else None,
+        **stats(applied, "executed"),
+        **stats(lat, "observed"),
     }
 
 
@@ -104,8 +120,10 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     results = [measure(p, args.commands, args.out) for p in ("realtime", "lockstep")]
     for r in results:
-        print(f"{r['pacing']:9s} teleop -> executed: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, "
-              f"max {r['max_ms']:.1f} ms ({r['executed']}/{r['commands']} commands seen executed)")  # fmt: skip
+        for name in ("executed", "observed"):
+            print(f"{r['pacing']:9s} teleop -> {name}: p50 {r[name + '_p50_ms']:.1f} ms, "
+                  f"p99 {r[name + '_p99_ms']:.1f} ms, max {r[name + '_max_ms']:.1f} ms "
+                  f"({r['executed']}/{r['commands']} commands seen executed)")  # fmt: skip
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
 
 

@@ -53,7 +53,9 @@ class Observation(Message):
     """robot -> actor, after a reset (``step`` 0) and after every executed step.
 
     ``action`` is the command the robot actually executed for this step (in ``realtime``
-    pacing it may be a held one); ``cmd_seq`` is its sequence number (-1: none yet)."""
+    pacing it may be a held one, or one that took over mid-step); ``cmd_seq`` is its sequence
+    number (-1: none yet) and ``cmd_applied_ns`` the wall-clock time (``time.time_ns()``)
+    at which the robot began executing it (0: none yet)."""
 
     kind: ClassVar[str] = "observation"
     robot: int = 0
@@ -62,6 +64,7 @@ class Observation(Message):
     obs: list[float]
     action: list[float] | None = None
     cmd_seq: int = -1
+    cmd_applied_ns: int = 0
     reward: float = 0.0
     dense_reward: float = 0.0
     terminated: bool = False

@@ -9,11 +9,16 @@
 Pacing: ``lockstep`` steps once per command (command ``step`` must be the next step of the
 current episode; stale ones are dropped and counted) - fast training. ``realtime`` steps at
 the task's control frequency whether or not a command arrived, holding the last one like a
-real arm, and counts missed deadlines (a step that finished after its slot ended).
+real arm, and counts missed deadlines (a step that finished after its slot ended). Its
+physics substeps are spread over the period, and a command that arrives mid-period takes
+over at the next substep (as a real arm's servo loop takes a new target between two
+control ticks); each observation says when its command began to execute
+(``cmd_applied_ns``).
 """
 
 from __future__ import annotations
 
+import functools
 import queue
 import signal
 import threading
@@ -36,6 +41,7 @@ from robot_io.messages import (
 from robot_io.tasks import TaskEnv, make_env
 
 Pacing = Literal["lockstep", "realtime"]
+SERVO_SPAN = 0.8  # share of a realtime control period over which its physics substeps run
 
 
 class RobotServer:
@@ -66,6 +72,7 @@ class RobotServer:
         self.done = True
         self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
         self.held_seq = -1
+        self._applied_seq, self.applied_ns = -1, 0
         self.low, self.high = self.spec.action_bounds()
         self._pub = session.declare_publisher(
             keys.obs(index), congestion_control=zenoh.CongestionControl.BLOCK
@@ -103,6 +110,7 @@ class RobotServer:
         self.episode, self.seed, self.done = req.episode, req.seed, False
         self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
         self.held_seq = -1
+        self._applied_seq, self.applied_ns = -1, 0
         self.counters["resets"] += 1
         msg = Observation(
             robot=self.index, episode=req.episode, step=0, obs=floats(obs), seed=req.seed
@@ -132,9 +140,9 @@ class RobotServer:
         self.held, self.held_seq = clipped, cmd.seq
         return cmd
 
-    def _step(self) -> None:
+    def _step(self, substep=None) -> None:
         t = time.perf_counter()
-        r = self.env.step(self.held)
+        r = self.env.step(self.held, substep)
         self.counters["env_step_us"] += int((time.perf_counter() - t) * 1e6)
         self.done = bool(r.terminated or r.truncated)
         self.counters["steps"] += 1
@@ -147,6 +155,7 @@ class RobotServer:
                 obs=floats(r.obs),
                 action=floats(self.held),
                 cmd_seq=self.held_seq,
+                cmd_applied_ns=self.applied_ns,
                 reward=float(r.reward),
                 dense_reward=float(r.dense_reward),
                 terminated=bool(r.terminated),
@@ -198,30 +207,71 @@ class RobotServer:
                 except queue.Empty:
                     continue
                 if self._handle(kind, item):
+                    self._mark_applied()
                     self._step()
         else:
-            deadline = time.monotonic()
-            while not stop.is_set():
-                self.presence.beat()
-                now = time.monotonic()
-                if self.done:
-                    deadline = now  # idle between episodes: no slots are owed
-                timeout = max(0.0, deadline - now) if not self.done else 0.1
+            self._run_realtime(stop)
+
+    def _run_realtime(self, stop: threading.Event) -> None:
+        """A control period is the task's physics substeps spread over wall time (a real arm's
+        servo loop): a command that lands mid-period becomes the controller's new goal at the
+        next substep, a few ms later, instead of waiting for the next period. The substeps
+        span the first ``SERVO_SPAN`` of the period, leaving the rest for the step's reward,
+        observation and publication; a command that lands then starts the next period.
+        Resets that land mid-period wait for its end."""
+        start = time.monotonic()
+        while not stop.is_set():
+            self.presence.beat()
+            if self.done:  # idle between episodes: no periods are owed
                 try:
-                    kind, item = self.events.get(timeout=timeout)
-                    self._handle(kind, item)
-                    if kind == "reset":
-                        deadline = time.monotonic() + self.period
-                    continue
+                    kind, item = self.events.get(timeout=0.1)
                 except queue.Empty:
-                    pass
-                if self.done:
                     continue
-                self._step()
-                deadline += self.period
-                if time.monotonic() > deadline:
-                    self.counters["missed_deadlines"] += 1
-                    deadline = time.monotonic()
+                self._handle(kind, item)
+                start = time.monotonic()
+                continue
+            episode = self.episode
+            while True:  # what arrived since the last period's last substep
+                try:
+                    kind, item = self.events.get_nowait()
+                except queue.Empty:
+                    break
+                self._handle(kind, item)
+            if self.done or self.episode != episode:  # a reset began a new episode
+                start = time.monotonic()
+                continue
+            self._mark_applied()
+            deferred: list = []
+            self._step(functools.partial(self._substep, start=start, deferred=deferred))
+            for q in deferred:
+                self._reset(q)
+            start += self.period
+            if time.monotonic() > start:
+                self.counters["missed_deadlines"] += 1
+                start = time.monotonic()
+
+    def _substep(self, i: int, n: int, start: float, deferred: list) -> np.ndarray | None:
+        """Before physics substep ``i`` of ``n``: wait for its time, taking commands as they
+        come (resets are kept for the period's end); the newest command if one took over."""
+        seq = self.held_seq
+        target = start + SERVO_SPAN * self.period * i / n
+        while (left := target - time.monotonic()) > 0 or not self.events.empty():
+            try:
+                kind, item = self.events.get(timeout=max(left, 0.0))
+            except queue.Empty:
+                break
+            if kind == "reset":
+                deferred.append(item)
+            else:
+                self._command(item)
+        if self.held_seq == seq:
+            return None
+        self._mark_applied()
+        return self.held
+
+    def _mark_applied(self) -> None:
+        if self.held_seq != self._applied_seq:
+            self._applied_seq, self.applied_ns = self.held_seq, time.time_ns()
 
     def close(self) -> None:
         self.presence.close()

@@ -343,11 +343,21 @@ class TaskEnv:
         self._raw = raw
         return self._flatten(raw)
 
-    def step(self, action: np.ndarray) -> StepResult:
-        action = np.clip(
+    def _clip(self, action) -> np.ndarray:
+        return np.clip(
             np.asarray(action, dtype=np.float64), self.spec.action_low, self.spec.action_high
         )
-        raw, dense, _, _ = self.env.step(action)
+
+    def step(self, action: np.ndarray, substep=None) -> StepResult:
+        """One control step. ``substep(i, n)``, when given, is called before each physics
+        substep ``i`` in ``1..n-1`` of the step (a real arm's servo loop between two control
+        ticks); a new action it returns is applied from that substep on, as a new controller
+        goal, and the step's reward and observation follow as usual."""
+        action = self._clip(action)
+        if substep is None:
+            raw, dense, _, _ = self.env.step(action)
+        else:
+            raw, dense = self._step_with(action, substep)
         self._t += 1
         self._raw = raw
         success = bool(self.env._check_success())
@@ -355,6 +365,34 @@ class TaskEnv:
         terminated = success and self.terminate_on_success
         truncated = (not terminated) and self._t >= self.spec.horizon
         return StepResult(self._flatten(raw), reward, terminated, truncated, success, float(dense))
+
+    def _step_with(self, action: np.ndarray, substep) -> tuple[dict, float]:
+        """robosuite's ``MujocoEnv.step`` (1.5), with ``substep`` consulted between the physics
+        substeps; ``policy_step`` is set again on the substep where a new action lands, so the
+        controller takes it as a fresh goal from the pose it is in."""
+        env = self.env
+        if env.done:
+            raise ValueError("executing action in terminated episode")
+        env.timestep += 1
+        n = int(env.control_timestep / env.model_timestep)
+        policy_step = True
+        for i in range(n):
+            if i > 0 and (new := substep(i, n)) is not None:
+                action, policy_step = self._clip(new), True
+            if env.lite_physics:
+                env.sim.step1()
+            else:
+                env.sim.forward()
+            env._pre_action(action, policy_step)
+            if env.lite_physics:
+                env.sim.step2()
+            else:
+                env.sim.step()
+            env._update_observables()
+            policy_step = False
+        env.cur_time += env.control_timestep
+        dense, _, _ = env._post_action(action)
+        return env._get_observations(), dense
 
     def render(self, camera: str | None = None) -> np.ndarray | None:
         """Last rendered image of ``camera`` (HxWx3 uint8), if cameras are on."""

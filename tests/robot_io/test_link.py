@@ -139,6 +139,21 @@ def test_realtime_pacing_holds_the_last_command_at_the_control_rate(router, robo
             if o.cmd_seq == 42:
                 held.append(o)
         assert all(o.action == up for o in held)  # the command is held step after step
+        assert len({o.cmd_applied_ns for o in held}) == 1  # applied once, then held
+        # a command that lands mid-period takes over at the next physics substep (2 ms apart),
+        # not at the next period: sent 25 ms after an observation (which leaves ~10 ms before
+        # the period ends), it would otherwise wait ~35 ms
+        down = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0]
+        rc.obs_in.drain()
+        assert rc.obs_in.get(timeout=1.0) is not None
+        time.sleep(0.025)
+        sent = time.time_ns()
+        rc.cmd_pub.put(encode(ActionCommand(seq=43, episode=0, step=0, action=down)))
+        o = rc.obs_in.get(timeout=1.0)
+        while o is not None and o.cmd_seq != 43:
+            o = rc.obs_in.get(timeout=1.0)
+        assert o is not None and o.action == down
+        assert 0 < (o.cmd_applied_ns - sent) / 1e6 < 20, (o.cmd_applied_ns - sent) / 1e6
         assert server.counters["missed_deadlines"] <= 2
     finally:
         rc.close()
