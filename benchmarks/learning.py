@@ -74,6 +74,13 @@ ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
         {"bc_only_dims": (6,)},
     ),
     "+ dense reward + success bonus": ("sac", True, {"reward": "dense", "success_bonus": 33.0}, {}),
+    "awr actor": ("sac", True, {}, {"actor_objective": "awr"}),
+    "awr actor + success replay": (
+        "sac",
+        True,
+        {"success_to_offline": True},
+        {"actor_objective": "awr"},
+    ),
 }
 
 

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
-from learners.bc import bc_mse, bc_nll
+from learners.bc import TARGET_LIMIT, bc_mse, bc_nll
 from learners.buffer import Batch
 from learners.networks import CriticEnsemble, ResidualActor, TanhGaussianActor
 
@@ -75,6 +75,18 @@ class SACConfig:
     2.5 let the Q term walk the behaviour-cloned actor off the demos (eval success 0.84 -> 0.38
     at 5k env steps, 2 seeds), 0.5 kept it at 0.6-0.9 over 5k steps. 0 disables the BC term
     (plain SAC with RLPD mixing)."""
+    actor_objective: str = "q"
+    """How the actor improves after pre-training. ``q``: SAC's reparameterised loss (follow the
+    critics' action-gradient), with the BC term above. ``awr``: advantage-weighted regression
+    (AWR, Peng et al. 2019; AWAC, Nair et al. 2020): regress the actor's mean onto the batch's
+    own actions, demo and online rows alike, each weighted by ``exp(A / (awr_beta * std A))``
+    with ``A = Q(s, a) - Q(s, mean(s))``; the actor never follows the critics' gradient into
+    actions no one tried. The entropy term still sets the exploration std."""
+    awr_beta: float = 1.0
+    """AWR temperature, in units of the batch's advantage std (1: a row one std better than the
+    policy's own action counts e times more)."""
+    awr_max_weight: float = 20.0
+    """Clip of the AWR weights before they are normalised to mean 1 (AWAC/CRR clip at 20-100)."""
     bc_only_dims: tuple[int, ...] = ()
     """Action dimensions that take no gradient from Q in the actor loss, only from the BC
     term (and the entropy term). For a gripper whose command only counts by its sign (robosuite's
@@ -170,6 +182,8 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
         if sac.cfg.bc_nll_weight > 0:
             loss = bc + sac.cfg.bc_nll_weight * bc_nll(sac.actor, batch.obs[:k], batch.action[:k])
         return loss, logp, bc
+    if sac.cfg.actor_objective == "awr":
+        return awr_loss(sac, batch, logp, det)
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
     if sac.bc_only_mask is not None:  # these dimensions learn from the BC term alone
         action = torch.where(sac.bc_only_mask, action.detach(), action)
@@ -181,6 +195,28 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
         lam = sac.cfg.bc_alpha / (q.abs().mean().detach() + 1e-6)
         return entropy_term - lam * q.mean() + bc, logp, bc
     return entropy_term - q.mean(), logp, torch.zeros(())
+
+
+def awr_weights(sac: SAC, batch: Batch, det: Tensor) -> Tensor:
+    """exp(A / (beta * std A)), clipped and normalised to mean 1, A = Q(s, a) - Q(s, mean(s))."""
+    with torch.no_grad():
+        obs = torch.cat([batch.obs, batch.obs])
+        q = sac.critic(obs, torch.cat([batch.action, det.detach()])).mean(dim=0)
+        n = len(batch.obs)
+        adv = q[:n] - q[n:]
+        z = adv / (sac.cfg.awr_beta * adv.std() + 1e-6)
+        w = z.clamp(max=math.log(sac.cfg.awr_max_weight)).exp()
+        return w / w.mean()
+
+
+def awr_loss(sac: SAC, batch: Batch, logp: Tensor, det: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """alpha * log pi + sum_i w_i |mean(s_i) - a_i|^2 / B over the whole batch (AWR/AWAC)."""
+    w = awr_weights(sac, batch, det)
+    err = ((det - batch.action.clamp(-TARGET_LIMIT, TARGET_LIMIT)) ** 2).sum(-1)
+    entropy_term = (sac.temperature.detach() * logp).mean()
+    k = batch.num_offline
+    bc = err[:k].detach().mean() if k > 0 else torch.zeros(())
+    return entropy_term + (w * err).mean(), logp, bc
 
 
 def temperature_loss(sac: SAC, logp: Tensor) -> tuple[Tensor, Tensor]:
@@ -236,6 +272,8 @@ class SAC:
 
     def __init__(self, obs_dim: int, action_dim: int, cfg: SACConfig | None = None, device="cpu"):
         self.cfg = cfg = cfg or SACConfig()
+        if cfg.actor_objective not in ("q", "awr"):
+            raise ValueError(f"actor_objective must be q or awr, got {cfg.actor_objective!r}")
         if cfg.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {cfg.precision!r}")
         self.obs_dim, self.action_dim = obs_dim, action_dim

@@ -43,6 +43,7 @@ def _params(module):
             utd_ratio=3,
             backup_entropy=True,
         ),
+        SACConfig(actor_objective="awr"),
     ],
 )
 def test_update_changes_parameters_and_returns_finite_metrics(cfg):
@@ -87,6 +88,35 @@ def test_actor_step_computes_no_critic_weight_gradients():
     sampler = _sampler()
     sac.critic_opt.zero_grad(set_to_none=True)
     sac.update_actor(sampler.sample())
+    assert all(p.grad is None for p in sac.critic.parameters())
+
+
+def test_awr_weights_rank_rows_by_advantage_and_average_one():
+    from learners.sac import awr_weights
+
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(actor_objective="awr", awr_max_weight=5.0))
+    batch = _sampler().sample()
+    _, _, det = sac.actor.sample(batch.obs)
+    w = awr_weights(sac, batch, det)
+    with torch.no_grad():
+        adv = sac.critic(batch.obs, batch.action).mean(0) - sac.critic(batch.obs, det).mean(0)
+    assert torch.isfinite(w).all() and abs(float(w.mean()) - 1.0) < 1e-5
+    order = torch.argsort(adv)
+    assert (w[order].diff() >= -1e-6).all()  # a better row never weighs less
+    sac.cfg.awr_max_weight = 1.0  # exp(z) clipped at 1: every row better than the policy ties
+    w1 = awr_weights(sac, batch, det)
+    better = adv > 0
+    assert 0 < int(better.sum()) < len(adv)
+    assert torch.allclose(w1[better], w1[better].max()) and (w1[~better] < w1[better].max()).all()
+    with pytest.raises(ValueError, match="actor_objective"):
+        SAC(OBS, ACT, SACConfig(actor_objective="nope"))
+
+
+def test_awr_actor_step_takes_no_gradient_through_the_critics():
+    sac = SAC(OBS, ACT, SACConfig(actor_objective="awr"))
+    sac.critic_opt.zero_grad(set_to_none=True)
+    sac.update_actor(_sampler().sample())
     assert all(p.grad is None for p in sac.critic.parameters())
 
 
