@@ -29,6 +29,54 @@ def mlp(sizes: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+OBS_SCALE_FLOOR = 0.01
+"""Smallest per-feature scale of the observation standardisation: features that hardly vary
+in the demos (the cube's height on the table, a quaternion component) would otherwise be
+blown up by a tiny std as soon as they move online."""
+
+
+def obs_stats(obs, floor: float = OBS_SCALE_FLOOR) -> tuple[Tensor, Tensor]:
+    """(mean, max(std, floor)) per feature of an (N, obs_dim) array: the standardisation of
+    :class:`ObsNorm`, computed from the demos (LeRobot normalises state the same way, from
+    its dataset's stats)."""
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    return o.mean(0), o.std(0, correction=0).clamp(min=floor)
+
+
+class ObsNorm(nn.Module):
+    """``(obs - loc) / scale`` with fixed buffers (identity until :meth:`set` is called).
+
+    The buffers are part of the state dict, so an exported actor carries its own
+    standardisation and acts on raw observations. State dicts from before it existed load as
+    the identity."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        self.register_buffer("loc", torch.zeros(obs_dim))
+        self.register_buffer("scale", torch.ones(obs_dim))
+        self._register_load_state_dict_pre_hook(self._fill_missing)
+
+    def _fill_missing(self, state_dict, prefix, *args) -> None:
+        for name in ("loc", "scale"):
+            state_dict.setdefault(prefix + name, getattr(self, name).detach().clone())
+
+    @torch.no_grad()
+    def set(self, loc: Tensor, scale: Tensor) -> None:
+        self.loc.copy_(loc)
+        self.scale.copy_(scale)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return (obs - self.loc) / self.scale
+
+
+def set_obs_norm(modules, loc: Tensor, scale: Tensor) -> None:
+    """Set every :class:`ObsNorm` inside ``modules`` (actors, critics, their targets)."""
+    for m in modules:
+        for sub in m.modules():
+            if isinstance(sub, ObsNorm):
+                sub.set(loc, scale)
+
+
 class _Acts:
     """``act``: one numpy observation in, one numpy action out (batch 1, fp32, no autograd)."""
 
@@ -59,10 +107,11 @@ class TanhGaussianActor(_Acts, nn.Module):
         super().__init__()
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.hidden, self.layer_norm = tuple(hidden), layer_norm
+        self.obs_norm = ObsNorm(obs_dim)
         self.net = mlp([obs_dim, *hidden, 2 * action_dim], layer_norm)
 
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        mean, log_std = self.net(self.obs_norm(obs)).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
 
@@ -86,7 +135,7 @@ class TanhGaussianActor(_Acts, nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""
-        mean, _ = self.net(obs).chunk(2, dim=-1)
+        mean, _ = self.net(self.obs_norm(obs)).chunk(2, dim=-1)
         return torch.tanh(mean)
 
     def config(self) -> dict:
@@ -195,6 +244,7 @@ class CriticEnsemble(nn.Module):
     ):
         super().__init__()
         self.num_members, self.layer_norm = num_members, layer_norm
+        self.obs_norm = ObsNorm(obs_dim)
         sizes = [obs_dim + action_dim, *hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -224,7 +274,7 @@ class CriticEnsemble(nn.Module):
                 own, e.g. detached ones for the actor loss.
         """
         w, b, g, s = params if params is not None else self.param_groups()
-        x = torch.cat([obs, action], dim=-1)
+        x = torch.cat([self.obs_norm(obs), action], dim=-1)
         # Every layer is one baddbmm; the input is shared by the members through a stride-0
         # expand, not copied. (torch.matmul's broadcasting of (B, in) @ (E, in, h) copies
         # (E, B, h) tensors in forward and backward: measured, 3 copies per SAC update.)

@@ -36,7 +36,7 @@ from learners.checkpoint import (
     save_checkpoint,
 )
 from learners.sac import SAC
-from learners.trainer import TrainConfig, _meta, load_demos
+from learners.trainer import TrainConfig, _meta, add_success_bonus, apply_obs_norm, load_demos
 from robot_io.link import Inbox, Keys, Presence
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
 from robot_io.tasks import get_task
@@ -85,6 +85,7 @@ class Learner:
         self.counters: Counter = Counter({"lost": 0, "duplicates": 0, "transitions": 0})
         self.sac = SAC(spec.obs_dim, spec.action_dim, cfg.sac)
         demos = load_demos(cfg.demos, cfg.task, cfg.reward, cfg.success_bonus)
+        apply_obs_norm(cfg, demos, self.sac.networks())
         warm = warm_start(cfg.warm_start, spec) if cfg.warm_start else None
         n_warm = len(warm) if warm is not None else 0
         cap = min(cfg.buffer_capacity, cfg.steps + 1 + n_warm)
@@ -260,8 +261,7 @@ class Learner:
         rew = np.asarray(batch.reward[sl], dtype=np.float32)
         done = np.asarray(batch.terminated[sl], dtype=np.float32)
         inter = np.asarray(batch.is_intervention[sl], dtype=np.float32)
-        if self.cfg.success_bonus:
-            rew = rew + np.float32(self.cfg.success_bonus) * done
+        rew = add_success_bonus(rew, done, self.cfg.success_bonus)
         self.online.extend(obs, act, rew, nxt, done, inter)
         if self.replay is not None:
             trunc, eps = batch.truncated[sl], batch.episode[sl]

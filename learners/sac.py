@@ -315,6 +315,11 @@ class SAC:
         self._actor_params = list(self.actor.parameters())
         self.num_updates = 0
 
+    def networks(self) -> list[torch.nn.Module]:
+        """Actor, critics, target critics (and IBRL's reference): what holds an ObsNorm."""
+        ref = [] if self.reference is None else [self.reference]
+        return [self.actor, self.critic, self.critic_target, *ref]
+
     @property
     def temperature(self) -> Tensor:
         return self.log_alpha.exp()

@@ -19,7 +19,7 @@ from demos.dataset import Transitions, load_transitions
 from learners.bc import BC, BCConfig
 from learners.buffer import MixedSampler, ReplayBuffer, SuccessReplay, add_transition
 from learners.checkpoint import BestPolicy, export_actor, save_checkpoint
-from learners.networks import TanhGaussianActor
+from learners.networks import TanhGaussianActor, obs_stats, set_obs_norm
 from learners.sac import SAC, SACConfig
 from robot_io.tasks import (
     EVAL_SEED_BASE,
@@ -77,6 +77,11 @@ class TrainConfig:
     """Also append every successful training episode to the offline buffer (self-imitation,
     Oh et al. 2018): the BC term and the demo half of each batch then cover the policy's own
     successes, not only the demos."""
+    obs_norm: bool = True
+    """Standardise observations, in actor and critics alike, by the demos' per-feature mean
+    and std (std floored at ``OBS_SCALE_FLOOR``), as LeRobot normalises state by its
+    dataset's stats. Raw, lift's grasp features (gripper-to-cube offset, finger positions)
+    are centimetres in a vector of unit-scale joint cosines. No demos: no standardisation."""
     buffer_capacity: int = 1_000_000
     """Online buffer size (SB3/HIL-SERL default)."""
     checkpoint_every: int = 10_000
@@ -159,6 +164,12 @@ def evaluate(
     )
 
 
+def add_success_bonus(reward, terminated, bonus: float):
+    """``reward + bonus`` on the steps that reached success (``terminated``: episodes end on
+    success), for one step's float or a batch's arrays alike (``TrainConfig.success_bonus``)."""
+    return reward + np.float32(bonus) * terminated if bonus else reward
+
+
 def load_demos(
     paths: list[str], task: str, reward: str, success_bonus: float = 0.0
 ) -> Transitions | None:
@@ -171,8 +182,7 @@ def load_demos(
     if not parts:
         return None
     demos = Transitions.concat(parts)
-    if success_bonus:
-        demos.reward = demos.reward + np.float32(success_bonus) * demos.done
+    demos.reward = add_success_bonus(demos.reward, demos.done, success_bonus)
     return demos
 
 
@@ -242,6 +252,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> dict:
     return summary
 
 
+def apply_obs_norm(cfg: TrainConfig, demos: Transitions | None, modules) -> bool:
+    """Set the demos' observation standardisation in ``modules`` (``cfg.obs_norm``)."""
+    if not cfg.obs_norm or demos is None or len(demos) == 0:
+        return False
+    set_obs_norm(modules, *obs_stats(demos.obs))
+    return True
+
+
 def _eval_row(log: MetricsLog, step: int, res: EvalResult, t0: float, **extra) -> dict:
     return log.write("eval", step, wall_s=time.time() - t0, **res.to_dict(), **extra)
 
@@ -250,6 +268,7 @@ def _train_bc(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     if demos is None or len(demos) == 0:
         raise ValueError("BC needs demonstrations (--demos)")
     bc = BC(spec.obs_dim, spec.action_dim, cfg.bc)
+    apply_obs_norm(cfg, demos, [bc.actor])
     buf = ReplayBuffer(len(demos), spec.obs_dim, spec.action_dim, seed=cfg.seed)
     buf.extend_transitions(demos)
     t0 = time.time()
@@ -282,6 +301,7 @@ def _train_bc(cfg, spec, demos, eval_env, log, out, progress) -> dict:
 
 def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
     sac = SAC(spec.obs_dim, spec.action_dim, cfg.sac)
+    apply_obs_norm(cfg, demos, sac.networks())
     online = ReplayBuffer(
         min(cfg.buffer_capacity, cfg.steps + 1), spec.obs_dim, spec.action_dim, seed=cfg.seed
     )
@@ -333,7 +353,7 @@ def _train_sac(cfg, spec, demos, eval_env, log, out, progress) -> dict:
         else:
             action = policy.act(obs, deterministic=False)
         r = env.step(action)
-        reward = r.reward + (cfg.success_bonus if r.terminated else 0.0)
+        reward = float(add_success_bonus(r.reward, r.terminated, cfg.success_bonus))
         add_transition(online, offline, obs, action, reward, r.obs, float(r.terminated), False)
         if replay is not None:
             replay.add(episode, obs, action, reward, r.obs, r.terminated, r.truncated, False)

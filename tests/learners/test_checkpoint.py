@@ -80,6 +80,33 @@ def test_exported_actor_alone_reproduces_actions(tmp_path):
     np.testing.assert_array_equal(actor.act(o), sac.actor.act(o))
 
 
+def test_exported_actor_carries_its_observation_standardisation(tmp_path):
+    from learners.networks import obs_stats, set_obs_norm
+
+    sac, _ = _trained()
+    rng = np.random.default_rng(0)
+    demo_obs = rng.normal(3.0, 0.5, (200, OBS)).astype(np.float32)
+    demo_obs[:, 0] = 1.0  # a constant feature: its scale is floored, not zero
+    loc, scale = obs_stats(demo_obs)
+    assert abs(float(scale[0]) - 0.01) < 1e-6
+    assert torch.allclose(loc[1:], torch.full((OBS - 1,), 3.0), atol=0.1)
+    o = demo_obs[0]
+    before = sac.actor.act(o)
+    set_obs_norm(sac.networks(), loc, scale)
+    assert not np.array_equal(sac.actor.act(o), before)  # the actor sees standardised input
+    for net in (sac.critic, sac.critic_target):
+        assert torch.equal(net.obs_norm.loc, loc) and torch.equal(net.obs_norm.scale, scale)
+    export_actor(sac.actor, tmp_path / "policy", {})
+    actor, _ = load_actor(tmp_path / "policy")  # acts on raw observations, as deployed
+    np.testing.assert_array_equal(actor.act(o), sac.actor.act(o))
+    # an actor exported before the standardisation existed loads as the identity
+    old = {k: v for k, v in sac.actor.state_dict().items() if "obs_norm" not in k}
+    fresh = TanhGaussianActor(OBS, ACT)
+    fresh.load_state_dict(old)
+    assert torch.equal(fresh.obs_norm.loc, torch.zeros(OBS))
+    assert torch.equal(fresh.obs_norm.scale, torch.ones(OBS))
+
+
 def test_residual_actor_checkpoint_and_export_round_trip(tmp_path):
     torch.manual_seed(0)
     sac = SAC(OBS, ACT, SACConfig(residual_scale=0.3))

@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import torch
 
 from learners.checkpoint import load_actor
 from learners.sac import SACConfig
@@ -40,6 +41,12 @@ def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift
     )
     actor, meta = load_actor(tmp_path / "policy")
     assert meta["task"]["name"] == "lift" and actor.obs_dim == 42
+    # standardised by the demos' stats (TrainConfig.obs_norm), carried in the export
+    from learners.networks import obs_stats
+    from learners.trainer import load_demos
+
+    loc, scale = obs_stats(load_demos([str(lift_demos)], "lift", "sparse").obs)
+    assert torch.equal(actor.obs_norm.loc, loc) and torch.equal(actor.obs_norm.scale, scale)
     # policy_best/: the actor of the best evaluation, with the score that chose it
     _, best = load_actor(tmp_path / "policy_best")
     top = max(evals, key=lambda e: (e["success_rate"], -e["mean_length"]))
@@ -102,3 +109,14 @@ def test_scripted_policy_cycle_time_is_reported():
 
     res = evaluate(ExpertActor(), env, 2)
     assert res.success_rate == 1.0 and 0.5 < res.cycle_time_s < 5.0
+
+
+def test_success_bonus_lands_on_the_successful_demo_steps_only(lift_demos):
+    from learners.trainer import load_demos
+
+    plain = load_demos([str(lift_demos)], "lift", "sparse")
+    bonus = load_demos([str(lift_demos)], "lift", "sparse", success_bonus=5.0)
+    done = plain.done.astype(bool)
+    assert done.any() and (~done).any()
+    np.testing.assert_allclose(bonus.reward[done], plain.reward[done] + 5.0)
+    np.testing.assert_array_equal(bonus.reward[~done], plain.reward[~done])
