@@ -183,6 +183,7 @@ class ResidualActor(_Acts, nn.Module):
         self.scale = scale
         self.obs_dim, self.action_dim = base.obs_dim, base.action_dim
         self.residual = TanhGaussianActor(base.obs_dim, base.action_dim, hidden)
+        self.residual.obs_norm.load_state_dict(base.obs_norm.state_dict())  # the base's stats
         last = self.residual.net[-1]
         with torch.no_grad():  # the mean rows: a correction of exactly zero
             last.weight[: self.action_dim].zero_()

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from learners.buffer import MixedSampler, ReplayBuffer
-from learners.networks import CriticEnsemble, TanhGaussianActor
+from learners.networks import CriticEnsemble, TanhGaussianActor, set_obs_norm
 from learners.sac import SAC, SACConfig, polyak_update
 
 OBS, ACT = 12, 7
@@ -165,10 +165,12 @@ def test_polyak_update():
 def test_residual_actor_starts_at_the_base_and_stays_within_scale():
     torch.manual_seed(0)
     sac = SAC(OBS, ACT, SACConfig(residual_scale=0.2))
+    set_obs_norm(sac.networks(), torch.full((OBS,), 0.5), torch.full((OBS,), 2.0))
     obs = torch.randn(64, OBS)
     base = sac.actor(obs).detach()
     sac.start_residual()
     torch.testing.assert_close(sac.actor(obs), base)
+    assert torch.equal(sac.actor.residual.obs_norm.scale, torch.full((OBS,), 2.0))
     sampler = _sampler()
     for _ in range(30):
         sac.update(sampler.sample)
