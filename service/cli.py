@@ -35,6 +35,11 @@ def _check_pacing(pacing: str) -> None:
         _fail(f"--pacing must be lockstep or realtime, got {pacing!r}")
 
 
+def _dash(value) -> str:
+    """A table cell: "-" for a missing value (but 0 is a value: reached at the first eval)."""
+    return "-" if value is None else str(value)
+
+
 def _fail(msg: str) -> None:
     console.print(f"[red]error:[/red] {msg}")
     raise typer.Exit(2)
@@ -167,7 +172,7 @@ def train(
     cycle = f"{ev['cycle_time_s']:.2f}" if ev["cycle_time_s"] is not None else "-"
     table.add_row(
         str(out), algo, f"{ev['success_rate']:.0%} of {ev['episodes']}", f"{ev['mean_return']:.2f}", cycle,
-        str(summary.get("steps_to_90") or "-"), f"{summary['wall_s']:.0f}",
+        _dash(summary.get("steps_to_90")), f"{summary['wall_s']:.0f}",
     )  # fmt: skip
     console.print(table)
     console.print(
@@ -388,7 +393,7 @@ def _run_job(spec, out: Path, port: int | None) -> None:
     table.add_row(
         spec.job, "ok" if result.ok else f"failed: {result.reason}",
         f"{ev['success_rate']:.0%} of {ev['episodes']}" if ev else "-",
-        str(result.summary.get("steps_to_90") or "-"), str(result.summary.get("lost_transitions")),
+        _dash(result.summary.get("steps_to_90")), str(result.summary.get("lost_transitions")),
         f"{result.summary['wall_s']:.0f}",
     )  # fmt: skip
     console.print(table)
