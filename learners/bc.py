@@ -44,9 +44,14 @@ TARGET_LIMIT = 0.98
 |log pi|, without bound."""
 
 
+def bc_errors(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-row sum-over-dimensions squared error against the clamped target."""
+    return ((pred - target.clamp(-TARGET_LIMIT, TARGET_LIMIT)) ** 2).sum(-1)
+
+
 def bc_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Sum-over-dimensions squared error, batch mean, against the clamped target."""
-    return ((pred - target.clamp(-TARGET_LIMIT, TARGET_LIMIT)) ** 2).sum(-1).mean()
+    """:func:`bc_errors`, batch mean."""
+    return bc_errors(pred, target).mean()
 
 
 def bc_nll(actor: TanhGaussianActor, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
-from learners.bc import TARGET_LIMIT, bc_mse, bc_nll
+from learners.bc import bc_errors, bc_mse, bc_nll
 from learners.buffer import Batch
 from learners.networks import CriticEnsemble, ResidualActor, TanhGaussianActor
 
@@ -212,7 +212,7 @@ def awr_weights(sac: SAC, batch: Batch, det: Tensor) -> Tensor:
 def awr_loss(sac: SAC, batch: Batch, logp: Tensor, det: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """alpha * log pi + sum_i w_i |mean(s_i) - a_i|^2 / B over the whole batch (AWR/AWAC)."""
     w = awr_weights(sac, batch, det)
-    err = ((det - batch.action.clamp(-TARGET_LIMIT, TARGET_LIMIT)) ** 2).sum(-1)
+    err = bc_errors(det, batch.action)
     entropy_term = (sac.temperature.detach() * logp).mean()
     k = batch.num_offline
     bc = err[:k].detach().mean() if k > 0 else torch.zeros(())

@@ -252,12 +252,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, progress: bool = True) -> dict:
     return summary
 
 
-def apply_obs_norm(cfg: TrainConfig, demos: Transitions | None, modules) -> bool:
+def apply_obs_norm(cfg: TrainConfig, demos: Transitions | None, modules) -> None:
     """Set the demos' observation standardisation in ``modules`` (``cfg.obs_norm``)."""
-    if not cfg.obs_norm or demos is None or len(demos) == 0:
-        return False
-    set_obs_norm(modules, *obs_stats(demos.obs))
-    return True
+    if cfg.obs_norm and demos is not None and len(demos) > 0:
+        set_obs_norm(modules, *obs_stats(demos.obs))
 
 
 def _eval_row(log: MetricsLog, step: int, res: EvalResult, t0: float, **extra) -> dict:
