@@ -33,6 +33,7 @@ ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
     "- BC term (bc_alpha 0)": ("sac", True, {}, {"bc_alpha": 0.0}),
     "- BC pre-training": ("sac", True, {"pretrain_steps": 0}, {}),
     "- LayerNorm critics": ("sac", True, {}, {"layer_norm": False}),
+    "bf16 learner": ("sac", True, {}, {"precision": "bf16"}),
     "+ IBRL BC proposal": ("sac", True, {}, {"bc_proposal": True}),
     "+ 10 critics, subset 2": ("sac", True, {}, {"num_critics": 10, "critic_subset": 2}),
     "+ success replay": ("sac", True, {"success_to_offline": True}, {}),

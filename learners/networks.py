@@ -110,8 +110,19 @@ class TanhGaussianActor(_Acts, nn.Module):
         self.obs_norm = ObsNorm(obs_dim)
         self.net = mlp([obs_dim, *hidden, 2 * action_dim], layer_norm)
 
+    def _out(self, obs: Tensor) -> Tensor:
+        """The network's output; under bf16 autocast its last layer runs in fp32, so means,
+        stds and log-probs keep fp32 precision."""
+        x = self.obs_norm(obs)
+        if not torch.is_autocast_enabled(x.device.type):
+            return self.net(x)
+        for i in range(len(self.net) - 1):
+            x = self.net[i](x)
+        with torch.autocast(x.device.type, enabled=False):
+            return self.net[-1](x.float())
+
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.net(self.obs_norm(obs)).chunk(2, dim=-1)
+        mean, log_std = self._out(obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
 
@@ -135,7 +146,7 @@ class TanhGaussianActor(_Acts, nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""
-        mean, _ = self.net(self.obs_norm(obs)).chunk(2, dim=-1)
+        mean, _ = self._out(obs).chunk(2, dim=-1)
         return torch.tanh(mean)
 
     def config(self) -> dict:
@@ -281,10 +292,12 @@ class CriticEnsemble(nn.Module):
         # (E, B, h) tensors in forward and backward: measured, 3 copies per SAC update.)
         h = x.expand(self.num_members, *x.shape) if x.dim() == 2 else x
         last = len(w) - 1
-        for i in range(last + 1):
+        for i in range(last):
             h = torch.baddbmm(b[i], h, w[i])
-            if i < last:
-                if self.layer_norm:
-                    h = F.layer_norm(h, h.shape[-1:]) * g[i] + s[i]
-                h = F.relu(h)
-        return h.squeeze(-1)
+            if self.layer_norm:  # the affine in the activations' dtype (bf16 under autocast)
+                h = torch.addcmul(s[i].to(h.dtype), F.layer_norm(h, h.shape[-1:]), g[i].to(h.dtype))
+            h = F.relu(h)
+        if torch.is_autocast_enabled(h.device.type):  # Q-values in fp32 precision
+            with torch.autocast(h.device.type, enabled=False):
+                return torch.baddbmm(b[last], h.float(), w[last]).squeeze(-1)
+        return torch.baddbmm(b[last], h, w[last]).squeeze(-1)

@@ -44,6 +44,7 @@ def _params(module):
             backup_entropy=True,
         ),
         SACConfig(actor_objective="awr"),
+        SACConfig(precision="bf16"),
     ],
 )
 def test_update_changes_parameters_and_returns_finite_metrics(cfg):
@@ -234,3 +235,20 @@ def test_bc_only_dims_take_no_gradient_from_q():
 def test_bc_only_dims_are_checked():
     with pytest.raises(ValueError, match="bc_only_dims"):
         SAC(OBS, ACT, SACConfig(bc_only_dims=(7,)))
+
+
+def test_bf16_autocast_keeps_q_values_and_log_probs_in_fp32():
+    """Under bf16 autocast the hidden layers run in bf16, but the critics' and the actor's
+    last layers run in fp32: Q-values, means and log-probs keep fp32 precision."""
+    torch.manual_seed(0)
+    critic = CriticEnsemble(OBS, ACT, (32, 32), 2, layer_norm=True)
+    actor = TanhGaussianActor(OBS, ACT, (32, 32))
+    obs, act = torch.randn(16, OBS), torch.rand(16, ACT) * 2 - 1
+    q32 = critic(obs, act)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        q16 = critic(obs, act)
+        a, logp, det = actor.sample(obs)
+        mean, log_std = actor.dist_params(obs)
+    assert q16.dtype == logp.dtype == a.dtype == det.dtype == mean.dtype == torch.float32
+    assert torch.allclose(q16, q32, atol=0.05)  # bf16 hidden layers: close, not equal
+    assert not torch.equal(q16, q32)
