@@ -113,6 +113,7 @@ def main() -> None:
         "hilserve bf16 autocast (no LN)": hilserve_update(
             layer_norm=False, bc_alpha=0.0, precision="bf16"
         ),
+        "hilserve default, bf16 autocast": hilserve_update(precision="bf16"),
         "ceiling: the update's matmuls alone": matmul_floor(),
     }
     res = side_by_side(contenders, "stable-baselines3 SAC.train", args.rounds, args.seconds)

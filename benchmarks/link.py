@@ -126,9 +126,16 @@ def _on_cpu(cpu: int | None):
     return lambda: os.sched_setaffinity(0, {cpu})
 
 
-def link_loop(steps: int, record: bool, workdir: Path, pin: tuple[int, int] | None = None) -> dict:
+def link_loop(
+    steps: int,
+    record: bool,
+    workdir: Path,
+    pin: tuple[int, int] | None = None,
+    link: str = "client",
+) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
-    (robot CPU, actor CPU), so neither migrates between cores."""
+    (robot CPU, actor CPU), so neither migrates between cores. ``link``: the job's zenoh
+    sessions (client or peer)."""
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
@@ -146,7 +153,7 @@ def link_loop(steps: int, record: bool, workdir: Path, pin: tuple[int, int] | No
         task=TASK, steps=steps, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
         eval_every=0, final_sync_timeout_s=5,
     )  # fmt: skip
-    js = JobSpec(job=job, train=TrainConfig(task=TASK), actor=actor_cfg)
+    js = JobSpec(job=job, train=TrainConfig(task=TASK), actor=actor_cfg, link=link)
     spec_path = workdir / f"{job}.json"
     js.save(spec_path)
     cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
@@ -182,6 +189,31 @@ def link_loop(steps: int, record: bool, workdir: Path, pin: tuple[int, int] | No
         report["mcap_bytes"] = sum(f.stat().st_size for f in files)
         report["mcap_mb_per_s"] = report["mcap_bytes"] / 1e6 / report["train_wall_s"]
     return report
+
+
+def step_split(report: dict) -> dict[str, float]:
+    """Where one step of a link round went (ms), from the processes' own counters: the env
+    step in the robot; the command's and the observation's one-way transit (sent -> decoded
+    by the receiving loop, zenoh and queue hand-offs included); the robot's remaining work
+    (validation, building and encoding the observation); the actor's own work outside its
+    wait for the robot (policy, safety layer, transitions, teleop poll)."""
+    c, rc = report["counters"], report.get("robot_counters", {})
+    n, per_step = report["train_steps"], 1e3 / report["steps_per_s"]
+    if not n or not rc.get("steps"):
+        return {}
+    ms = lambda us, k: us / max(k, 1) / 1e3  # noqa: E731
+    env = ms(rc["env_step_us"], rc["steps"])
+    cmd = ms(rc.get("cmd_transit_us", 0), rc.get("cmds", 0))
+    obs = ms(c.get("obs_transit_us", 0), n)
+    wait = ms(c["robot_wait_us"], n)
+    return {
+        "step": per_step,
+        "env.step": env,
+        "cmd transit": cmd,
+        "obs transit": obs,
+        "robot other": wait - env - cmd - obs,
+        "actor own + resets": per_step - wait,
+    }
 
 
 def _sender(endpoint: str, job: str, batches: int, n: int) -> None:
@@ -310,15 +342,22 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
-        variants = [("link", False, None), ("link+record", True, None)]
+        variants = [  # name, recorder, pinning, sessions
+            ("link", False, None, "client"),
+            ("link+record", True, None, "client"),
+            ("link+record, peer", True, None, "peer"),
+        ]
         if args.pin:
-            variants += [("link, pinned 0/1", False, (0, 1)), ("link, pinned 0/0", False, (0, 0))]
+            variants += [
+                ("link, pinned 0/1", False, (0, 1), "client"),
+                ("link, pinned 0/0", False, (0, 0), "client"),
+            ]
         rows = {"bare": [], **{v[0]: [] for v in variants}}
         reports = {v[0]: [] for v in variants}
         for _ in range(args.rounds):
             rows["bare"].append(bare_loop(args.steps))
-            for name, rec, pin in variants:
-                rep = link_loop(args.steps, rec, args.out, pin)
+            for name, rec, pin, link in variants:
+                rep = link_loop(args.steps, rec, args.out, pin, link)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)
@@ -332,6 +371,14 @@ def main() -> None:
                 "ratio": statistics.median(ratios),
             }
         print_table("Actor loop, lift, env steps/s", ov, "steps", "bare")
+        for name, reps in reports.items():
+            split = step_split(max(reps, key=lambda r: r["steps_per_s"]))
+            print(
+                f"{name}, fastest round, ms per step: "
+                + ", ".join(f"{k} {v:.3f}" for k, v in split.items())
+            )
+            for r in reps:
+                r["step_split_ms"] = step_split(r)
         rec_cost = [
             1 - a["steps_per_s"] / b["steps_per_s"]
             for a, b in zip(reports["link+record"], reports["link"], strict=True)

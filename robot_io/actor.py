@@ -145,6 +145,8 @@ class RobotClient:
                     self.counters["refreshed_cmds"] += 1
                 continue
             if obs.episode == episode and obs.step == step:
+                # published (robot clock) -> in this loop: the link's one-way cost
+                self.counters["obs_transit_us"] += int((time.time() - obs.stamp) * 1e6)
                 return obs
             self.counters["stale_obs"] += 1
         raise RobotUnavailable(f"robot {self.index}: no observation for step {step}")
@@ -508,13 +510,20 @@ class Actor:
         self.metrics_pub.undeclare()
 
 
-def main(job: str, connect: str, cfg: ActorConfig, index: int = 0, realtime: bool = False) -> dict:
+def main(
+    job: str,
+    connect: str,
+    cfg: ActorConfig,
+    index: int = 0,
+    realtime: bool = False,
+    peer: bool = False,
+) -> dict:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     torch.set_num_threads(1)
     stop = install_stop_handlers()
-    session = open_session(connect)
+    session = open_session(connect, peer=peer)
     actor = Actor(session, Keys(job), cfg, index=index, realtime=realtime)
     state = "stopped"
     try:

@@ -93,9 +93,27 @@ def zenoh_config(
     return conf
 
 
-def open_session(connect: str | list[str]) -> zenoh.Session:
-    """A client session connected to the router at ``connect`` (``tcp/HOST:PORT``)."""
+PEER_LISTEN = "tcp/127.0.0.1:0"
+"""Where a ``peer`` session listens: loopback, any free port (peers of one machine's job)."""
+
+
+def is_loopback(endpoint: str) -> bool:
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1")
+
+
+def open_session(connect: str | list[str], peer: bool = False) -> zenoh.Session:
+    """A client session connected to the router at ``connect`` (``tcp/HOST:PORT``).
+
+    ``peer``: a peer session instead, connected to the router and listening on loopback, so
+    that the job's other peers (a robot and its actor) reach it directly: one hop instead of
+    two through the router for the observations and commands (zenoh's gossip, through the
+    router, tells each peer where the others listen). Only for a router on this machine."""
     endpoints = [connect] if isinstance(connect, str) else list(connect)
+    if peer:
+        if not all(is_loopback(e) for e in endpoints):
+            raise ValueError(f"peer sessions are for a router on this machine, not {endpoints}")
+        return zenoh.open(zenoh_config("peer", connect=endpoints, listen=[PEER_LISTEN]))
     return zenoh.open(zenoh_config("client", connect=endpoints))
 
 

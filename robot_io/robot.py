@@ -123,6 +123,9 @@ class RobotServer:
         cmd, _ = decode_counted(ActionCommand, raw, self.counters)
         if cmd is None:
             return None
+        # sent (actor clock) -> decoded here: the link's one-way cost, for the benchmarks
+        self.counters["cmd_transit_us"] += int((time.time() - cmd.stamp) * 1e6)
+        self.counters["cmds"] += 1
         a = np.asarray(cmd.action, dtype=np.float32)
         if a.shape != (self.spec.action_dim,) or not np.isfinite(a).all():
             self.counters["dropped"] += 1
@@ -302,6 +305,7 @@ def main(
     pacing: Pacing = "lockstep",
     reward: str = "sparse",
     camera_hz: float = 0.0,
+    peer: bool = False,
 ) -> None:
     import os
 
@@ -311,7 +315,7 @@ def main(
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless: no X server
     stop = install_stop_handlers()
     env = make_env(task, reward=reward, terminate_on_success=True, offscreen=camera_hz > 0)
-    session = open_session(connect)
+    session = open_session(connect, peer=peer)
     server = RobotServer(session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz)
     try:
         server.run(stop)

@@ -211,6 +211,10 @@ def evaluate_cmd(
 
 
 CONNECT_HELP = "Zenoh router endpoint (tcp/HOST:PORT)."
+PEER_HELP = (
+    "Open a zenoh peer session (router on this machine): robot and actor talk directly, "
+    "one hop instead of two."
+)
 
 
 @app.command()
@@ -224,13 +228,17 @@ def robot(
     camera_hz: Annotated[
         float, typer.Option(min=0, help="Publish camera frames this often (0: off).")
     ] = 0.0,
+    peer: Annotated[bool, typer.Option(help=PEER_HELP)] = False,
 ) -> None:
     """Serve a simulated robot on the link (observations, commands, reset queries)."""
     from robot_io.robot import main
 
     _check_task(task)
     _check_pacing(pacing)
-    main(task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz)
+    main(
+        task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz,
+        peer=peer,
+    )  # fmt: skip
 
 
 @app.command()
@@ -239,13 +247,14 @@ def actor(
     spec: Annotated[Path, typer.Option(help="job.json written by `hilserve run`.")],
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
     index: Annotated[int, typer.Option(min=0, help="Actor (and robot) index.")] = 0,
+    peer: Annotated[bool, typer.Option(help=PEER_HELP)] = False,
 ) -> None:
     """Drive robot <index> with the newest policy; ship transitions to the learner."""
     from robot_io.actor import main
     from service.runner import JobSpec
 
     js = JobSpec.load(spec)
-    out = main(job, connect, js.actor, index=index, realtime=js.pacing == "realtime")
+    out = main(job, connect, js.actor, index=index, realtime=js.pacing == "realtime", peer=peer)
     console.print_json(json.dumps(out, default=str))
 
 
@@ -331,7 +340,8 @@ def run(
     config: Annotated[
         Path | None,
         typer.Option(
-            help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}.'
+            help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}, '
+            '"link" (client or peer).'
         ),
     ] = None,
     resume: Annotated[
@@ -364,7 +374,8 @@ def run(
     overrides = json.loads(config.read_text()) if config else {}
     actor_over = overrides.pop("actor", {})
     human_cfg = HumanConfig(**overrides.pop("human", {}))
-    extra = {k: overrides.pop(k) for k in ("publish_every", "flush_every_s") if k in overrides}
+    extra_keys = ("publish_every", "flush_every_s", "link")
+    extra = {k: overrides.pop(k) for k in extra_keys if k in overrides}
     train_cfg = TrainConfig(
         task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,
         eval_every=eval_every, eval_episodes=eval_episodes,

@@ -28,7 +28,7 @@ from pathlib import Path
 from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
 from robot_io.actor import ActorConfig
 from robot_io.human import HumanConfig
-from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, open_router
+from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, is_loopback, open_router
 from robot_io.messages import Metrics
 from robot_io.safety import SafetyConfig
 
@@ -50,6 +50,9 @@ class JobSpec:
     human: HumanConfig = field(default_factory=HumanConfig)
     camera_hz: float = 0.0
     """Camera frames per second from each robot (for the teleop page and the log)."""
+    link: str = "client"
+    """"peer": robots and actors open zenoh peer sessions and talk directly, one hop
+    instead of two through the router (only when the router is on this machine)."""
 
     def to_dict(self) -> dict:
         return {
@@ -63,6 +66,7 @@ class JobSpec:
             "interventions": self.interventions,
             "human": asdict(self.human),
             "camera_hz": self.camera_hz,
+            "link": self.link,
         }
 
     @classmethod
@@ -115,6 +119,10 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
             ]  # fmt: skip
     for i in range(spec.num_actors):
         cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
+    if spec.link == "peer" and is_loopback(connect):
+        for name, argv in cmds.items():
+            if name.startswith(("robot/", "actor/")):
+                argv.append("--peer")
     return cmds
 
 

@@ -94,6 +94,11 @@ class JobSpecIn(BaseModel):
         description="Camera frames/s from each robot, for the teleop page and the log "
         "(0: off; rendering costs tens of ms per frame on a CPU).",
     )  # fmt: skip
+    link: Literal["client", "peer"] = Field(
+        "client",
+        description="'peer': robots and actors open zenoh peer sessions and talk directly, one "
+        "hop instead of two through the service's router (which must be on the same machine).",
+    )
     num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
     seed: int = Field(0, ge=0)
     pacing: Literal["lockstep", "realtime"] = "lockstep"

@@ -51,7 +51,8 @@ def spec_to_runner(
     return JobSpec(job=job_id, train=train, actor=actor, pacing=spec["pacing"],
                    num_actors=spec["num_actors"], interventions=spec["interventions"],
                    human=HumanConfig(**spec.get("human", {})),
-                   camera_hz=spec.get("camera_hz", 0.0))  # fmt: skip
+                   camera_hz=spec.get("camera_hz", 0.0),
+                   link=spec.get("link", "client"))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:

@@ -249,6 +249,6 @@ def test_bf16_autocast_keeps_q_values_and_log_probs_in_fp32():
         q16 = critic(obs, act)
         a, logp, det = actor.sample(obs)
         mean, log_std = actor.dist_params(obs)
-    assert q16.dtype == logp.dtype == a.dtype == det.dtype == mean.dtype == torch.float32
+    assert {t.dtype for t in (q16, logp, a, det, mean, log_std)} == {torch.float32}
     assert torch.allclose(q16, q32, atol=0.05)  # bf16 hidden layers: close, not equal
     assert not torch.equal(q16, q32)

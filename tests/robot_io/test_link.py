@@ -25,8 +25,8 @@ def robot_server(router):
     endpoint, _ = router
     started = []
 
-    def start(pacing="lockstep", job="t"):
-        session = open_session(endpoint)
+    def start(pacing="lockstep", job="t", peer=False):
+        session = open_session(endpoint, peer=peer)
         env = make_env("lift")
         server = RobotServer(session, Keys(job), env, pacing=pacing)
         stop = threading.Event()
@@ -44,18 +44,21 @@ def robot_server(router):
         env.close()
 
 
-def client(endpoint, counters, job="t"):
-    session = open_session(endpoint)
+def client(endpoint, counters, job="t", peer=False):
+    session = open_session(endpoint, peer=peer)
     return session, RobotClient(session, Keys(job), 0, counters)
 
 
-def test_lockstep_reset_and_steps_match_the_simulator(router, robot_server):
+@pytest.mark.parametrize("peer", [False, True], ids=["clients", "peers"])
+def test_lockstep_reset_and_steps_match_the_simulator(router, robot_server, peer):
+    """Also with robot and actor as zenoh peers (direct, beside the router): the same
+    steps, the same drops."""
     from collections import Counter
 
     endpoint, _ = router
-    server = robot_server("lockstep")
+    server = robot_server("lockstep", peer=peer)
     counters = Counter()
-    session, rc = client(endpoint, counters)
+    session, rc = client(endpoint, counters, peer=peer)
     try:
         o = rc.reset(episode=0, seed=123, timeout=20)
         lift_env = make_env("lift")  # as fresh as the robot's (soft resets keep ~1e-4 m residue)
@@ -93,6 +96,11 @@ def test_lockstep_reset_and_steps_match_the_simulator(router, robot_server):
         rc.close()
         session.close()
         lift_env.close()
+
+
+def test_peer_sessions_are_only_for_a_router_on_this_machine():
+    with pytest.raises(ValueError, match="this machine"):
+        open_session("tcp/10.1.2.3:7447", peer=True)
 
 
 def test_malformed_reset_query_gets_an_error_reply(router, robot_server):

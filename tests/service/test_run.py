@@ -181,3 +181,14 @@ def test_a_resumed_job_continues_its_numbering_and_weights_version(lift_demos, t
     assert len(logs) == 2 and log0 in logs  # the first log was not overwritten
     (log1,) = [p for p in logs if p != log0]
     assert policy_versions(log1)[0] == v_end  # the resumed learner re-sent the same version
+
+
+def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_path):
+    from service.runner import role_commands
+
+    spec = JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="peer")
+    local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
+    assert {n for n, argv in local.items() if "--peer" in argv} == {"robot/0", "actor/0"}
+    remote = role_commands(tmp_path / "job.json", spec, "tcp/10.0.0.5:7447", tmp_path)
+    assert not any("--peer" in argv for argv in remote.values())  # peers advertise loopback
+    assert JobSpec.from_dict(spec.to_dict()).link == "peer"
