@@ -286,6 +286,28 @@ def _column(table, key: str, dtype) -> np.ndarray:
     return np.asarray(values, dtype=dtype).reshape(len(col), -1)
 
 
+def value_problems(obs: np.ndarray, act: np.ndarray, spec: TaskSpec) -> list[str]:
+    """NaN or Inf in the state or action frames, and actions outside the task's bounds: one
+    message each. What both the loader and ``demos.validate`` refuse."""
+    problems = []
+    for name, a in ((STATE, obs), (ACTION, act)):
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            problems.append(
+                f"feature {name!r} has NaN or Inf in {int(bad.sum())} frames "
+                f"(first: {int(np.argmax(bad))})"
+            )
+    finite = np.isfinite(act).all(axis=1)
+    low, high = np.asarray(spec.action_low), np.asarray(spec.action_high)
+    out = ((act < low - 1e-6) | (act > high + 1e-6)).any(axis=1) & finite
+    if out.any():
+        problems.append(
+            f"feature {ACTION!r} leaves the task's bounds [{low.min():g}, {high.max():g}] in "
+            f"{int(out.sum())} frames (min {act[finite].min():.3f}, max {act[finite].max():.3f})"
+        )
+    return problems
+
+
 def load_transitions(
     path: str | Path,
     task: str | TaskSpec,
@@ -318,15 +340,8 @@ def load_transitions(
     act = _column(table, ACTION, np.float32)
     ep = np.asarray(table.column("episode_index").to_numpy(), dtype=np.int64)
     n = len(obs)
-    if not np.isfinite(obs).all():
-        raise DatasetMismatchError(f"{path}: feature {STATE!r} has NaN or Inf values")
-    if not np.isfinite(act).all():
-        raise DatasetMismatchError(f"{path}: feature {ACTION!r} has NaN or Inf values")
-    if (act < spec.action_low - 1e-6).any() or (act > spec.action_high + 1e-6).any():
-        raise DatasetMismatchError(
-            f"{path}: feature {ACTION!r} leaves the task bounds [{spec.action_low}, {spec.action_high}]"
-            f" (min {act.min():.3f}, max {act.max():.3f})"
-        )
+    if problems := value_problems(obs, act, spec):
+        raise DatasetMismatchError(f"{path}: {problems[0]}")
     stored_reward = _column(table, REWARD, np.float32)[:, 0]
     last = np.ones(n, dtype=bool)
     last[:-1] = ep[1:] != ep[:-1]

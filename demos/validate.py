@@ -35,6 +35,7 @@ from demos.dataset import (
     _column,
     lerobot_features,
     skip_empty_image_embedding,
+    value_problems,
 )
 from robot_io.tasks import TaskSpec, get_task
 
@@ -202,19 +203,7 @@ def validate_dataset(
         return rep
     obs = np.concatenate([cols[s].astype(np.float64) for s in srcs[STATE]], axis=1)
     act = cols[srcs[ACTION][0]].astype(np.float64)
-    for name, a in ((STATE, obs), (ACTION, act)):
-        bad = ~np.isfinite(a).all(axis=1)
-        if bad.any():
-            p.append(
-                f"feature {name!r} has NaN or Inf in {int(bad.sum())} frames (first: {int(np.argmax(bad))})"
-            )
-    finite = np.isfinite(act).all(axis=1)
-    out = ((act < spec.action_low - 1e-6) | (act > spec.action_high + 1e-6)).any(axis=1) & finite
-    if out.any():
-        p.append(
-            f"feature {ACTION!r} leaves the task's bounds [-1, 1] in {int(out.sum())} frames "
-            f"(min {act[finite].min():.3f}, max {act[finite].max():.3f})"
-        )
+    p += value_problems(obs, act, spec)
     ep = cols["episode_index"][:, 0].astype(np.int64)
     fi = cols["frame_index"][:, 0].astype(np.int64)
     starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
