@@ -50,9 +50,10 @@ class JobSpec:
     human: HumanConfig = field(default_factory=HumanConfig)
     camera_hz: float = 0.0
     """Camera frames per second from each robot (for the teleop page and the log)."""
-    link: str = "client"
+    link: str = "peer"
     """"peer": robots and actors open zenoh peer sessions and talk directly, one hop
-    instead of two through the router (only when the router is on this machine)."""
+    instead of two through the router, when the router is on this machine (elsewhere they
+    stay its clients). "client": everything goes through the router."""
 
     def to_dict(self) -> dict:
         return {
@@ -119,6 +120,8 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
             ]  # fmt: skip
     for i in range(spec.num_actors):
         cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
+    if spec.link not in ("client", "peer"):
+        raise ValueError(f"link must be client or peer, not {spec.link!r}")
     if spec.link == "peer" and is_loopback(connect):
         for name, argv in cmds.items():
             if name.startswith(("robot/", "actor/")):

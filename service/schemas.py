@@ -95,9 +95,10 @@ class JobSpecIn(BaseModel):
         "(0: off; rendering costs tens of ms per frame on a CPU).",
     )  # fmt: skip
     link: Literal["client", "peer"] = Field(
-        "client",
+        "peer",
         description="'peer': robots and actors open zenoh peer sessions and talk directly, one "
-        "hop instead of two through the service's router (which must be on the same machine).",
+        "hop instead of two through the service's router, when it is on the same machine. "
+        "'client': everything goes through the router.",
     )
     num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
     seed: int = Field(0, ge=0)

@@ -52,7 +52,7 @@ def spec_to_runner(
                    num_actors=spec["num_actors"], interventions=spec["interventions"],
                    human=HumanConfig(**spec.get("human", {})),
                    camera_hz=spec.get("camera_hz", 0.0),
-                   link=spec.get("link", "client"))  # fmt: skip
+                   link=spec.get("link", "peer"))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:

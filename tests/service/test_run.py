@@ -192,3 +192,9 @@ def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_
     remote = role_commands(tmp_path / "job.json", spec, "tcp/10.0.0.5:7447", tmp_path)
     assert not any("--peer" in argv for argv in remote.values())  # peers advertise loopback
     assert JobSpec.from_dict(spec.to_dict()).link == "peer"
+    spec.link = "client"
+    local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
+    assert not any("--peer" in argv for argv in local.values())
+    spec.link = "direct"
+    with pytest.raises(ValueError, match="link must be client or peer"):
+        role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
