@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -70,7 +71,8 @@ def test_keys_in_a_terminal_move_the_arm():
         up = [a for _, a, _ in rows if a[2] > 0]
         assert len(up) > 10 and all(np.isclose(a[2], 0.5) or a[2] < 0.5 for a in up)
         z = get_task("lift").obs_slices()["robot0_eef_pos"].start + 2
-        ep = rows[0][2]
+        # the episode the human held longest (the 2 s hold can span an episode's end)
+        ep = Counter(e for _, _, e in rows).most_common(1)[0][0]
         zs = [o[z] for o, _, e in rows if e == ep]
         assert zs[-1] > zs[0] + 0.02, (zs[0], zs[-1])  # the arm went up by > 2 cm
         os.write(master, b"x")
