@@ -388,10 +388,13 @@ def run(
         final_eval_episodes=final_eval_episodes, eval_at_start=eval_episodes > 0,
         safety=safety, **actor_over,
     )  # fmt: skip
-    spec = JobSpec(
-        job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing,
-        interventions=interventions, human=human_cfg, **extra,
-    )  # fmt: skip
+    try:
+        spec = JobSpec(
+            job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing,
+            interventions=interventions, human=human_cfg, **extra,
+        )  # fmt: skip
+    except ValueError as e:
+        _fail(f"--config: {e}")
     _run_job(spec, out, port)
 
 

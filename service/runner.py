@@ -55,6 +55,10 @@ class JobSpec:
     instead of two through the router, when the router is on this machine (elsewhere they
     stay its clients). "client": everything goes through the router."""
 
+    def __post_init__(self) -> None:
+        if self.link not in ("client", "peer"):
+            raise ValueError(f"link must be client or peer, not {self.link!r}")
+
     def to_dict(self) -> dict:
         return {
             "job": self.job,
@@ -120,8 +124,6 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
             ]  # fmt: skip
     for i in range(spec.num_actors):
         cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
-    if spec.link not in ("client", "peer"):
-        raise ValueError(f"link must be client or peer, not {spec.link!r}")
     if spec.link == "peer" and is_loopback(connect):
         for name, argv in cmds.items():
             if name.startswith(("robot/", "actor/")):

@@ -195,6 +195,5 @@ def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_
     spec.link = "client"
     local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
     assert not any("--peer" in argv for argv in local.values())
-    spec.link = "direct"
     with pytest.raises(ValueError, match="link must be client or peer"):
-        role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
+        JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="direct")
