@@ -109,7 +109,11 @@ def main() -> None:
         "stable-baselines3 SAC.train": sb3_sac_train(OBS, ACT, HIDDEN, BATCH),
         "lerobot 0.6 SACAlgorithm.update": lerobot_sac_update(OBS, ACT, HIDDEN, 2, BATCH),
         "hilserve (no LayerNorm, = SB3 nets)": hilserve_update(layer_norm=False, bc_alpha=0.0),
+        "hilserve (no LayerNorm), autograd": hilserve_update(
+            layer_norm=False, bc_alpha=0.0, explicit_grads=False
+        ),
         "hilserve default (LayerNorm, BC term)": hilserve_update(),
+        "hilserve default, autograd": hilserve_update(explicit_grads=False),
         "hilserve bf16 autocast (no LN)": hilserve_update(
             layer_norm=False, bc_alpha=0.0, precision="bf16"
         ),

@@ -25,7 +25,7 @@ def mlp(sizes: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
         if i < len(sizes) - 2:
             if layer_norm:
                 layers.append(nn.LayerNorm(sizes[i + 1]))
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # Linear/LayerNorm do not save their output
     return nn.Sequential(*layers)
 
 
@@ -296,7 +296,7 @@ class CriticEnsemble(nn.Module):
             h = torch.baddbmm(b[i], h, w[i])
             if self.layer_norm:  # the affine in the activations' dtype (bf16 under autocast)
                 h = torch.addcmul(s[i].to(h.dtype), F.layer_norm(h, h.shape[-1:]), g[i].to(h.dtype))
-            h = F.relu(h)
+            h = F.relu(h, inplace=True)  # safe: baddbmm and addcmul do not save their output
         if torch.is_autocast_enabled(h.device.type):  # Q-values in fp32 precision
             with torch.autocast(h.device.type, enabled=False):
                 return torch.baddbmm(b[last], h.float(), w[last]).squeeze(-1)

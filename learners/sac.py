@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
+from learners import grads
 from learners.bc import bc_errors, bc_mse, bc_nll
 from learners.buffer import Batch
 from learners.networks import CriticEnsemble, ResidualActor, TanhGaussianActor
@@ -113,6 +114,10 @@ class SACConfig:
     """Clip gradients to this norm. None: no clipping (SAC, SB3, RLPD)."""
     fused_adam: bool = True
     """Use torch's fused Adam kernel (same maths, fewer kernel launches)."""
+    explicit_grads: bool = True
+    """Compute the gradients of the critic and actor losses by hand (:mod:`learners.grads`:
+    the same losses, differentiated without autograd's graph; tested against autograd) where
+    :func:`learners.grads.supported` covers the configuration. False: autograd always."""
     precision: str = "fp32"
     """``fp32`` or ``bf16`` (autocast of the loss computations; weights and optimizer state stay
     fp32). Acting always runs in fp32: bf16 is 5-8x slower at batch 1 on this CPU."""
@@ -348,13 +353,17 @@ class SAC:
     def _step(self, opt, loss: Tensor, params, metrics: bool = True) -> Tensor:
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        return self._apply(opt, params, metrics)
+
+    def _apply(self, opt, params, metrics: bool) -> Tensor:
+        """Clip (or measure) the gradients in ``.grad`` and take the optimizer step."""
         if self.cfg.max_grad_norm is not None:
             norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         elif metrics:
             norm = _grad_norm(params)
         else:
             norm = torch.full((), float("nan"))
-        opt.step()
+        grads.adam_step(opt)
         return norm
 
     def _autocast(self):
@@ -362,29 +371,46 @@ class SAC:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _explicit(self, bc_only: bool = False) -> bool:
+        return self.cfg.explicit_grads and grads.supported(self, bc_only)
+
     def update_critic(self, batch: Batch, metrics: bool = True) -> tuple[Tensor, Tensor, Tensor]:
-        with self._autocast():
-            loss, q = critic_loss(self, batch)
-        norm = self._step(self.critic_opt, loss, self._critic_params, metrics)
+        if self._explicit():
+            with torch.no_grad():
+                loss, q, gs = grads.critic_grads(self, batch, td_target(self, batch))
+            for p, g in zip(self._critic_params, gs, strict=True):
+                p.grad = g
+            norm = self._apply(self.critic_opt, self._critic_params, metrics)
+        else:
+            with self._autocast():
+                loss, q = critic_loss(self, batch)
+            norm = self._step(self.critic_opt, loss, self._critic_params, metrics)
         polyak_update(self._critic_params, self._target_params, self.cfg.tau)
         return loss.detach(), q.detach(), norm
 
     def update_actor(
         self, batch: Batch, bc_only: bool = False, metrics: bool = True
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        with self._autocast():
-            loss, logp, bc = actor_loss(self, batch, bc_only)
         opt = self.actor_opt
         if bc_only:
             if self._pretrain_opt is None:
                 self._pretrain_opt = torch.optim.Adam(self._actor_params, lr=self.cfg.pretrain_lr)
             opt = self._pretrain_opt
-        norm = self._step(opt, loss, self._actor_params, metrics)
+        if self._explicit(bc_only):
+            with torch.no_grad():
+                loss, logp, bc, gs = grads.actor_grads(self, batch)
+            for p, g in zip(self._actor_params, gs, strict=True):
+                p.grad = g
+            norm = self._apply(opt, self._actor_params, metrics)
+        else:
+            with self._autocast():
+                loss, logp, bc = actor_loss(self, batch, bc_only)
+            norm = self._step(opt, loss, self._actor_params, metrics)
         t_loss, t_grad = temperature_loss(self, logp)
         if bc_only:  # the temperature stays where it was configured until RL starts
             return loss.detach(), logp.detach(), bc.detach(), norm, t_loss
         self.log_alpha.grad = t_grad.reshape(self.log_alpha.shape)
-        self.temperature_opt.step()
+        grads.adam_step(self.temperature_opt)
         return loss.detach(), logp.detach(), bc.detach(), norm, t_loss.detach()
 
     def update(

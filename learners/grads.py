@@ -1,0 +1,249 @@
+"""SAC's gradients written out by hand: the losses of :mod:`learners.sac`, differentiated
+without autograd.
+
+An SAC update at batch 256 with [256, 256] networks is small: on one CPU core its matrix
+products take ~5 ms, and autograd's graph (about a thousand nodes, each recorded, saved and
+replayed) cost ~3 ms more. Here the forward passes run under ``no_grad`` and keep only what
+the backward pass needs; the backward pass is the chain rule, layer by layer, with aten's own
+ReLU and LayerNorm backward kernels. :func:`supported` says which configurations this covers;
+the rest take autograd. ``tests/learners/test_grads.py`` checks every gradient against
+autograd's.
+
+The tanh-Gaussian's log-prob has a short closed-form gradient: with ``u = mean + std * eps``
+and ``a = tanh(u)``, ``log pi = sum(-eps^2 / 2 - log std) - sum(log(1 - a^2))`` (up to a
+constant), so ``d log pi / du = 2 a`` and ``d log pi / d log std = -1`` besides the path
+through ``u``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor, nn
+from torch.optim import optimizer as _optimizer
+
+from learners.bc import TARGET_LIMIT
+from learners.networks import LOG_STD_MAX, LOG_STD_MIN, CriticEnsemble, TanhGaussianActor
+
+if TYPE_CHECKING:
+    from learners.buffer import Batch
+    from learners.sac import SAC
+
+_relu_bwd = torch.ops.aten.threshold_backward
+_add_relu_ = torch.ops.aten._add_relu_  # one pass for bias and ReLU
+_ln_bwd = torch.ops.aten.native_layer_norm_backward
+_LN_EPS = 1e-5  # F.layer_norm's and nn.LayerNorm's default
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def supported(sac: SAC, bc_only: bool = False) -> bool:
+    """Whether this module computes the update's gradients: fp32, the ``q`` actor objective,
+    a plain tanh-Gaussian actor (no residual, no IBRL reference), not BC pre-training."""
+    cfg = sac.cfg
+    return (
+        cfg.precision == "fp32"
+        and cfg.actor_objective == "q"
+        and not bc_only
+        and sac.reference is None
+        and type(sac.actor) is TanhGaussianActor
+    )
+
+
+def adam_step(opt: torch.optim.Optimizer) -> None:
+    """``opt.step()`` for a single-group fused Adam, without ``Optimizer.step``'s per-call
+    Python (hooks, grouping tensors by device and dtype: ~0.1 ms a call, measured): the same
+    ``_fused_adam_`` kernel on the same state, so checkpoints and results are unchanged.
+    Anything else (the first step, which creates the state; hooks; other options) goes
+    through ``opt.step()``."""
+    g = opt.param_groups[0] if len(opt.param_groups) == 1 else {}
+    plain = (
+        isinstance(opt, torch.optim.Adam)
+        and g.get("fused")
+        and not (g["amsgrad"] or g["maximize"] or g["weight_decay"] or g["differentiable"])
+        and not g.get("decoupled_weight_decay")
+        and not isinstance(g["lr"], Tensor)
+        and not (opt._optimizer_step_pre_hooks or opt._optimizer_step_post_hooks)
+    )
+    params = [p for p in g["params"] if p.grad is not None] if plain else []
+    state = [opt.state.get(p) for p in params]
+    hooks = _optimizer._global_optimizer_pre_hooks or _optimizer._global_optimizer_post_hooks
+    if not params or not all(state) or hooks:
+        opt.step()
+        return
+    steps = [st["step"] for st in state]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = g["betas"]
+    torch._fused_adam_(
+        params,
+        [p.grad for p in params],
+        [st["exp_avg"] for st in state],
+        [st["exp_avg_sq"] for st in state],
+        [],
+        steps,
+        amsgrad=False,
+        lr=g["lr"],
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=0.0,
+        eps=g["eps"],
+        maximize=False,
+        grad_scale=None,
+        found_inf=None,
+    )
+
+
+# -- critic ensemble --------------------------------------------------------------------------
+
+
+def critic_forward(critic: CriticEnsemble, x: Tensor, params) -> tuple[Tensor, list]:
+    """Q of every member, (E, B, 1), and what :func:`critic_backward` needs. ``x`` is the
+    normalised observation and the action side by side, (B, in)."""
+    w, b, g, s = params
+    h = x.expand(critic.num_members, *x.shape)
+    saved = []
+    for i in range(len(w) - 1):
+        if critic.layer_norm:
+            z = torch.baddbmm(b[i], h, w[i])
+            n, mu, rstd = torch.native_layer_norm(z, z.shape[-1:], None, None, _LN_EPS)
+            out = torch.addcmul(s[i], n, g[i]).relu_()
+        else:
+            n = mu = rstd = None
+            out = z = _add_relu_(torch.bmm(h, w[i]), b[i])
+        saved.append((h, z, n, mu, rstd, out))
+        h = out
+    saved.append((h,))
+    return torch.baddbmm(b[-1], h, w[-1]), saved
+
+
+def critic_backward(
+    critic: CriticEnsemble, gq: Tensor, params, saved: list, input_cols: slice | None = None
+) -> tuple[list[Tensor] | None, Tensor | None]:
+    """Back-propagate ``gq`` = dL/dQ, (E, B, 1), or (E, 1, 1) if it is the same for every row
+    (saves a pass over the hidden activations). Without ``input_cols`` (the critic step):
+    returns (the weights' gradients in ``critic.parameters()`` order, None). With them (the
+    actor step, through fixed weights): returns (None, dL/dx[:, input_cols] summed over the
+    members, (B, cols)) and computes no weight gradient."""
+    weight_grads = input_cols is None
+    w, _, g, _ = params
+    last = len(w) - 1
+    gw, gb = [None] * len(w), [None] * len(w)
+    gg, gs = [None] * len(g), [None] * len(g)
+    (h,) = saved[last]
+    if weight_grads:
+        gw[last], gb[last] = torch.bmm(h.mT, gq), gq.sum(1, keepdim=True)
+    gh = gq * w[last].mT  # an outer product: a bmm with k = 1 took 4x as long
+    for i in reversed(range(last)):
+        h_in, z, n, mu, rstd, out = saved[i]
+        gz = _relu_bwd(gh, out, 0)
+        if critic.layer_norm:
+            if weight_grads:
+                gg[i], gs[i] = (gz * n).sum(1, keepdim=True), gz.sum(1, keepdim=True)
+            gz = _ln_bwd(gz * g[i], z, z.shape[-1:], mu, rstd, None, None, [True, False, False])[0]
+        if weight_grads:
+            gw[i], gb[i] = torch.bmm(h_in.mT, gz), gz.sum(1, keepdim=True)
+        if i > 0:
+            gh = torch.bmm(gz, w[i].mT)
+        elif not weight_grads:
+            gh = torch.bmm(gz, w[0][:, input_cols].mT)
+    if not weight_grads:
+        return None, gh.sum(0)
+    return gw + gb + gg + gs, None
+
+
+def critic_grads(sac: SAC, batch: Batch, target: Tensor) -> tuple[Tensor, Tensor, list[Tensor]]:
+    """The critic loss of :func:`learners.sac.critic_loss` (sum over members of the mean
+    squared TD error) and its gradients. Returns (loss, Q (E, B), gradients)."""
+    critic = sac.critic
+    params = critic.param_groups()
+    x = torch.cat([critic.obs_norm(batch.obs), batch.action], dim=-1)
+    q, saved = critic_forward(critic, x, params)
+    diff = q - target.unsqueeze(-1)
+    loss = diff.square().mean(dim=1).sum()
+    grads, _ = critic_backward(critic, diff.mul_(2.0 / len(target)), params, saved)
+    return loss, q.squeeze(-1), grads
+
+
+# -- actor ------------------------------------------------------------------------------------
+
+
+def _mlp_forward(net: nn.Sequential, x: Tensor) -> tuple[Tensor, list]:
+    saved = []
+    for m in net:
+        if isinstance(m, nn.Linear):
+            saved.append(x)
+            x = torch.addmm(m.bias, x, m.weight.t())
+        elif isinstance(m, nn.LayerNorm):
+            y, mu, rstd = torch.native_layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
+            saved.append((x, mu, rstd))
+            x = y
+        else:  # ReLU
+            x = x.relu_()
+            saved.append(x)
+    return x, saved
+
+
+def _mlp_backward(net: nn.Sequential, g: Tensor, saved: list) -> dict[Tensor, Tensor]:
+    grads = {}
+    for m, sv in zip(reversed(net), reversed(saved), strict=True):
+        if isinstance(m, nn.Linear):
+            grads[m.weight], grads[m.bias] = torch.mm(g.t(), sv), g.sum(0)
+            if sv is not saved[0]:
+                g = torch.mm(g, m.weight)
+        elif isinstance(m, nn.LayerNorm):
+            x, mu, rstd = sv
+            g, grads[m.weight], grads[m.bias] = _ln_bwd(
+                g, x, m.normalized_shape, mu, rstd, m.weight, m.bias, [True, True, True]
+            )
+        else:
+            g = _relu_bwd(g, sv, 0)
+    return grads
+
+
+def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+    """The actor loss of :func:`learners.sac.actor_loss` (``q`` objective: alpha log pi, the
+    critics' mean Q scaled by the BC term's lambda, the BC term on the offline rows) and its
+    gradients. Returns (loss, log pi, BC MSE, gradients in ``actor.parameters()`` order)."""
+    actor, critic, cfg = sac.actor, sac.critic, sac.cfg
+    obs = batch.obs
+    n, k, adim = len(obs), batch.num_offline, actor.action_dim
+    out, saved = _mlp_forward(actor.net, actor.obs_norm(obs))
+    mean, raw = out[:, :adim], out[:, adim:]
+    t = torch.tanh(raw)
+    log_std = (t + 1).mul_(0.5 * (LOG_STD_MAX - LOG_STD_MIN)).add_(LOG_STD_MIN)
+    std = log_std.exp()
+    eps = torch.randn_like(mean)  # the same draw as TanhGaussianActor.sample
+    u = torch.addcmul(mean, std, eps)
+    a = torch.tanh(u)
+    log_jac = (math.log(2) - u - nn.functional.softplus(-2 * u)).mul_(2)
+    logp = (eps.square().mul_(-0.5) - log_std - _HALF_LOG_2PI - log_jac).sum(-1)
+
+    # Q of the sampled actions through the critics' (fixed) weights, back to the actions.
+    params = critic.param_groups()
+    x = torch.cat([critic.obs_norm(obs), a], dim=-1)
+    q, csaved = critic_forward(critic, x, params)
+    q = q.squeeze(-1).mean(dim=0)
+    alpha = sac.temperature.detach()
+    use_bc = cfg.bc_alpha > 0 and k > 0
+    lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones(())
+    gq = (-lam / (critic.num_members * n)).expand(critic.num_members, 1, 1)
+    _, ga = critic_backward(critic, gq, params, csaved, slice(x.shape[1] - adim, None))
+    if sac.bc_only_mask is not None:
+        ga = ga.masked_fill(sac.bc_only_mask, 0.0)
+
+    glogp = alpha / n
+    gu = ga.mul_(1 - a.square()).add_(a * (2 * glogp))
+    gmean = gu.clone()
+    loss = alpha * logp.mean() - lam * q.mean()
+    det = torch.tanh(mean[:k])
+    if use_bc:
+        err = det - batch.action[:k].clamp(-TARGET_LIMIT, TARGET_LIMIT)
+        bc = err.square().sum(-1).mean()
+        loss = loss + bc
+        gmean[:k] += err.mul_(2.0 / k).mul_(1 - det.square())
+    else:
+        bc = torch.zeros(())
+    graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(0.5 * (LOG_STD_MAX - LOG_STD_MIN)))
+    grads = _mlp_backward(actor.net, torch.cat([gmean, graw], dim=-1), saved)
+    return loss, logp, bc, [grads[p] for p in actor.parameters()]
