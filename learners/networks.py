@@ -292,7 +292,12 @@ class CriticEnsemble(nn.Module):
         # (E, B, h) tensors in forward and backward: measured, 3 copies per SAC update.)
         h = x.expand(self.num_members, *x.shape) if x.dim() == 2 else x
         last = len(w) - 1
+        dev = x.device.type
+        fused = not (self.layer_norm or torch.is_grad_enabled() or torch.is_autocast_enabled(dev))
         for i in range(last):
+            if fused:  # inference in fp32: bias and ReLU in one pass over the activations
+                h = torch.ops.aten._add_relu_(torch.bmm(h, w[i]), b[i])
+                continue
             h = torch.baddbmm(b[i], h, w[i])
             if self.layer_norm:  # the affine in the activations' dtype (bf16 under autocast)
                 h = torch.addcmul(s[i].to(h.dtype), F.layer_norm(h, h.shape[-1:]), g[i].to(h.dtype))
