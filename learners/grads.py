@@ -25,14 +25,19 @@ from torch import Tensor, nn
 from torch.optim import optimizer as _optimizer
 
 from learners.bc import TARGET_LIMIT
-from learners.networks import LOG_STD_MAX, LOG_STD_MIN, CriticEnsemble, TanhGaussianActor
+from learners.networks import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    CriticEnsemble,
+    TanhGaussianActor,
+    bias_relu_,
+)
 
 if TYPE_CHECKING:
     from learners.buffer import Batch
     from learners.sac import SAC
 
 _relu_bwd = torch.ops.aten.threshold_backward
-_add_relu_ = torch.ops.aten._add_relu_  # one pass for bias and ReLU
 _ln_bwd = torch.ops.aten.native_layer_norm_backward
 _LN_EPS = 1e-5  # F.layer_norm's and nn.LayerNorm's default
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -110,7 +115,7 @@ def critic_forward(critic: CriticEnsemble, x: Tensor, params) -> tuple[Tensor, l
             out = torch.addcmul(s[i], n, g[i]).relu_()
         else:
             n = mu = rstd = None
-            out = z = _add_relu_(torch.bmm(h, w[i]), b[i])
+            out = z = bias_relu_(torch.bmm(h, w[i]), b[i])
         saved.append((h, z, n, mu, rstd, out))
         h = out
     saved.append((h,))
@@ -226,7 +231,7 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     q = q.squeeze(-1).mean(dim=0)
     alpha = sac.temperature.detach()
     use_bc = cfg.bc_alpha > 0 and k > 0
-    lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones(())
+    lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones((), device=q.device)
     gq = (-lam / (critic.num_members * n)).expand(critic.num_members, 1, 1)
     _, ga = critic_backward(critic, gq, params, csaved, slice(x.shape[1] - adim, None))
     if sac.bc_only_mask is not None:

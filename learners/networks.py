@@ -234,6 +234,14 @@ def build_actor(config: dict) -> TanhGaussianActor | ResidualActor:
     )
 
 
+def bias_relu_(z: Tensor, bias: Tensor) -> Tensor:
+    """``relu(z + bias)`` in place, in one pass over ``z`` on the CPU (aten's ``_add_relu_``,
+    which has no CUDA kernel). Not for tensors autograd records."""
+    if z.device.type == "cpu":
+        return torch.ops.aten._add_relu_(z, bias)
+    return z.add_(bias).relu_()
+
+
 class CriticEnsemble(nn.Module):
     """E independent Q(s, a) networks evaluated together.
 
@@ -295,8 +303,8 @@ class CriticEnsemble(nn.Module):
         dev = x.device.type
         fused = not (self.layer_norm or torch.is_grad_enabled() or torch.is_autocast_enabled(dev))
         for i in range(last):
-            if fused:  # inference in fp32: bias and ReLU in one pass over the activations
-                h = torch.ops.aten._add_relu_(torch.bmm(h, w[i]), b[i])
+            if fused:  # inference in fp32
+                h = bias_relu_(torch.bmm(h, w[i]), b[i])
                 continue
             h = torch.baddbmm(b[i], h, w[i])
             if self.layer_norm:  # the affine in the activations' dtype (bf16 under autocast)
