@@ -2,12 +2,13 @@
 without autograd.
 
 An SAC update at batch 256 with [256, 256] networks is small: on one CPU core its matrix
-products take ~5 ms, and autograd's graph (about a thousand nodes, each recorded, saved and
-replayed) cost ~3 ms more. Here the forward passes run under ``no_grad`` and keep only what
-the backward pass needs; the backward pass is the chain rule, layer by layer, with aten's own
-ReLU and LayerNorm backward kernels. :func:`supported` says which configurations this covers;
-the rest take autograd. ``tests/learners/test_grads.py`` checks every gradient against
-autograd's.
+products take ~5 ms, and autograd's graph (hundreds of nodes, each recorded, saved and
+replayed) adds ~1 ms to its ~9 ms (docs/BENCHMARKS.md). Here the forward passes run under
+``no_grad`` and keep only what the backward pass needs; the backward pass is the chain rule,
+layer by layer, with aten's own ReLU and LayerNorm backward kernels. With
+``precision="bf16"`` the hidden layers run in bf16 and the output layers in fp32, as under
+autocast. :func:`supported` says which configurations this covers; the rest take autograd.
+``tests/learners/test_grads.py`` checks every gradient against autograd's.
 
 The tanh-Gaussian's log-prob has a short closed-form gradient: with ``u = mean + std * eps``
 and ``a = tanh(u)``, ``log pi = sum(-eps^2 / 2 - log std) - sum(log(1 - a^2))`` (up to a
@@ -44,16 +45,21 @@ _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def supported(sac: SAC, bc_only: bool = False) -> bool:
-    """Whether this module computes the update's gradients: fp32, the ``q`` actor objective,
-    a plain tanh-Gaussian actor (no residual, no IBRL reference), not BC pre-training."""
+    """Whether this module computes the update's gradients: the ``q`` actor objective, a
+    plain tanh-Gaussian actor (no residual, no IBRL reference), not BC pre-training."""
     cfg = sac.cfg
     return (
-        cfg.precision == "fp32"
-        and cfg.actor_objective == "q"
+        cfg.actor_objective == "q"
         and not bc_only
         and sac.reference is None
         and type(sac.actor) is TanhGaussianActor
     )
+
+
+def compute_dtype(sac: SAC) -> torch.dtype:
+    """The hidden layers' dtype: bf16 for ``precision="bf16"`` (weights, optimizer state and
+    the output layers stay fp32, as under autocast), else fp32."""
+    return torch.bfloat16 if sac.cfg.precision == "bf16" else torch.float32
 
 
 def adam_step(opt: torch.optim.Optimizer) -> None:
@@ -102,58 +108,75 @@ def adam_step(opt: torch.optim.Optimizer) -> None:
 # -- critic ensemble --------------------------------------------------------------------------
 
 
-def critic_forward(critic: CriticEnsemble, x: Tensor, params) -> tuple[Tensor, list]:
+def _low(ts, dtype: torch.dtype) -> list[Tensor]:
+    return [t if t.dtype == dtype else t.to(dtype) for t in ts]
+
+
+def critic_forward(
+    critic: CriticEnsemble, x: Tensor, params, dtype: torch.dtype = torch.float32
+) -> tuple[Tensor, list]:
     """Q of every member, (E, B, 1), and what :func:`critic_backward` needs. ``x`` is the
-    normalised observation and the action side by side, (B, in)."""
+    normalised observation and the action side by side, (B, in). With ``dtype`` bf16 the
+    hidden layers run in bf16 and the output layer in fp32, as under bf16 autocast in
+    :meth:`CriticEnsemble.forward`."""
     w, b, g, s = params
-    h = x.expand(critic.num_members, *x.shape)
+    w, b = [*_low(w[:-1], dtype), w[-1]], [*_low(b[:-1], dtype), b[-1]]
+    g, s = _low(g, dtype), _low(s, dtype)
+    h = x.to(dtype).expand(critic.num_members, *x.shape)
     saved = []
     for i in range(len(w) - 1):
         if critic.layer_norm:
             z = torch.baddbmm(b[i], h, w[i])
             n, mu, rstd = torch.native_layer_norm(z, z.shape[-1:], None, None, _LN_EPS)
             out = torch.addcmul(s[i], n, g[i]).relu_()
-        else:
+        elif dtype == torch.float32:
             n = mu = rstd = None
             out = z = bias_relu_(torch.bmm(h, w[i]), b[i])
+        else:  # the bias inside the product, rounded to bf16 once (as autocast's baddbmm)
+            n = mu = rstd = None
+            out = z = torch.baddbmm(b[i], h, w[i]).relu_()
         saved.append((h, z, n, mu, rstd, out))
         h = out
-    saved.append((h,))
+    h = h.float()
+    saved.append((h, (w, b, g, s)))
     return torch.baddbmm(b[-1], h, w[-1]), saved
 
 
 def critic_backward(
-    critic: CriticEnsemble, gq: Tensor, params, saved: list, input_cols: slice | None = None
+    critic: CriticEnsemble, gq: Tensor, saved: list, input_cols: slice | None = None
 ) -> tuple[list[Tensor] | None, Tensor | None]:
     """Back-propagate ``gq`` = dL/dQ, (E, B, 1), or (E, 1, 1) if it is the same for every row
-    (saves a pass over the hidden activations). Without ``input_cols`` (the critic step):
-    returns (the weights' gradients in ``critic.parameters()`` order, None). With them (the
-    actor step, through fixed weights): returns (None, dL/dx[:, input_cols] summed over the
-    members, (B, cols)) and computes no weight gradient."""
+    (saves a pass over the hidden activations), through the weights :func:`critic_forward`
+    used. Without ``input_cols`` (the critic step): returns (the weights' fp32 gradients in
+    ``critic.parameters()`` order, None). With them (the actor step, through fixed
+    weights): returns (None, dL/dx[:, input_cols] summed over the members, (B, cols), fp32)
+    and computes no weight gradient."""
     weight_grads = input_cols is None
-    w, _, g, _ = params
-    last = len(w) - 1
+    last = len(saved) - 1
+    h, (w, _, g, _) = saved[last]
+    f32 = torch.float32
     gw, gb = [None] * len(w), [None] * len(w)
     gg, gs = [None] * len(g), [None] * len(g)
-    (h,) = saved[last]
     if weight_grads:
         gw[last], gb[last] = torch.bmm(h.mT, gq), gq.sum(1, keepdim=True)
     gh = gq * w[last].mT  # an outer product: a bmm with k = 1 took 4x as long
     for i in reversed(range(last)):
         h_in, z, n, mu, rstd, out = saved[i]
-        gz = _relu_bwd(gh, out, 0)
+        gz = _relu_bwd(gh.to(out.dtype), out, 0)
         if critic.layer_norm:
             if weight_grads:
-                gg[i], gs[i] = (gz * n).sum(1, keepdim=True), gz.sum(1, keepdim=True)
+                gg[i] = (gz * n).sum(1, keepdim=True, dtype=f32)
+                gs[i] = gz.sum(1, keepdim=True, dtype=f32)
             gz = _ln_bwd(gz * g[i], z, z.shape[-1:], mu, rstd, None, None, [True, False, False])[0]
         if weight_grads:
-            gw[i], gb[i] = torch.bmm(h_in.mT, gz), gz.sum(1, keepdim=True)
+            gw[i] = torch.bmm(h_in.mT, gz).to(f32)
+            gb[i] = gz.sum(1, keepdim=True, dtype=f32)
         if i > 0:
             gh = torch.bmm(gz, w[i].mT)
         elif not weight_grads:
             gh = torch.bmm(gz, w[0][:, input_cols].mT)
     if not weight_grads:
-        return None, gh.sum(0)
+        return None, gh.sum(0, dtype=f32)
     return gw + gb + gg + gs, None
 
 
@@ -163,25 +186,33 @@ def critic_grads(sac: SAC, batch: Batch, target: Tensor) -> tuple[Tensor, Tensor
     critic = sac.critic
     params = critic.param_groups()
     x = torch.cat([critic.obs_norm(batch.obs), batch.action], dim=-1)
-    q, saved = critic_forward(critic, x, params)
+    q, saved = critic_forward(critic, x, params, compute_dtype(sac))
     diff = q - target.unsqueeze(-1)
     loss = diff.square().mean(dim=1).sum()
-    grads, _ = critic_backward(critic, diff.mul_(2.0 / len(target)), params, saved)
+    grads, _ = critic_backward(critic, diff.mul_(2.0 / len(target)), saved)
     return loss, q.squeeze(-1), grads
 
 
 # -- actor ------------------------------------------------------------------------------------
 
 
-def _mlp_forward(net: nn.Sequential, x: Tensor) -> tuple[Tensor, list]:
+def _mlp_forward(net: nn.Sequential, x: Tensor, dtype: torch.dtype) -> tuple[Tensor, list]:
+    """The actor's MLP; with ``dtype`` bf16 every layer but the output one runs in bf16, as
+    under autocast in :meth:`TanhGaussianActor._out`."""
     saved = []
-    for m in net:
+    x = x.to(dtype)
+    last = len(net) - 1
+    for i, m in enumerate(net):
         if isinstance(m, nn.Linear):
-            saved.append(x)
-            x = torch.addmm(m.bias, x, m.weight.t())
+            if i == last:
+                x = x.float()
+            wt, bias = (m.weight, m.bias) if i == last else _low((m.weight, m.bias), dtype)
+            saved.append((x, wt))
+            x = torch.addmm(bias, x, wt.t())
         elif isinstance(m, nn.LayerNorm):
-            y, mu, rstd = torch.native_layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
-            saved.append((x, mu, rstd))
+            wt, bias = _low((m.weight, m.bias), dtype)
+            y, mu, rstd = torch.native_layer_norm(x, m.normalized_shape, wt, bias, m.eps)
+            saved.append((x, mu, rstd, wt, bias))
             x = y
         else:  # ReLU
             x = x.relu_()
@@ -190,19 +221,19 @@ def _mlp_forward(net: nn.Sequential, x: Tensor) -> tuple[Tensor, list]:
 
 
 def _mlp_backward(net: nn.Sequential, g: Tensor, saved: list) -> dict[Tensor, Tensor]:
-    grads = {}
+    grads, f32 = {}, torch.float32
     for m, sv in zip(reversed(net), reversed(saved), strict=True):
         if isinstance(m, nn.Linear):
-            grads[m.weight], grads[m.bias] = torch.mm(g.t(), sv), g.sum(0)
+            x, wt = sv
+            grads[m.weight], grads[m.bias] = torch.mm(g.t(), x).to(f32), g.sum(0, dtype=f32)
             if sv is not saved[0]:
-                g = torch.mm(g, m.weight)
+                g = torch.mm(g, wt)
         elif isinstance(m, nn.LayerNorm):
-            x, mu, rstd = sv
-            g, grads[m.weight], grads[m.bias] = _ln_bwd(
-                g, x, m.normalized_shape, mu, rstd, m.weight, m.bias, [True, True, True]
-            )
+            x, mu, rstd, wt, bias = sv
+            g, gw, gb = _ln_bwd(g, x, m.normalized_shape, mu, rstd, wt, bias, [True, True, True])
+            grads[m.weight], grads[m.bias] = gw.to(f32), gb.to(f32)
         else:
-            g = _relu_bwd(g, sv, 0)
+            g = _relu_bwd(g.to(sv.dtype), sv, 0)
     return grads
 
 
@@ -213,7 +244,8 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     actor, critic, cfg = sac.actor, sac.critic, sac.cfg
     obs = batch.obs
     n, k, adim = len(obs), batch.num_offline, actor.action_dim
-    out, saved = _mlp_forward(actor.net, actor.obs_norm(obs))
+    dtype = compute_dtype(sac)
+    out, saved = _mlp_forward(actor.net, actor.obs_norm(obs), dtype)
     mean, raw = out[:, :adim], out[:, adim:]
     t = torch.tanh(raw)
     log_std = (t + 1).mul_(0.5 * (LOG_STD_MAX - LOG_STD_MIN)).add_(LOG_STD_MIN)
@@ -227,13 +259,13 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     # Q of the sampled actions through the critics' (fixed) weights, back to the actions.
     params = critic.param_groups()
     x = torch.cat([critic.obs_norm(obs), a], dim=-1)
-    q, csaved = critic_forward(critic, x, params)
+    q, csaved = critic_forward(critic, x, params, dtype)
     q = q.squeeze(-1).mean(dim=0)
     alpha = sac.temperature.detach()
     use_bc = cfg.bc_alpha > 0 and k > 0
     lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones((), device=q.device)
     gq = (-lam / (critic.num_members * n)).expand(critic.num_members, 1, 1)
-    _, ga = critic_backward(critic, gq, params, csaved, slice(x.shape[1] - adim, None))
+    _, ga = critic_backward(critic, gq, csaved, slice(x.shape[1] - adim, None))
     if sac.bc_only_mask is not None:
         ga = ga.masked_fill(sac.bc_only_mask, 0.0)
 

@@ -235,9 +235,9 @@ def build_actor(config: dict) -> TanhGaussianActor | ResidualActor:
 
 
 def bias_relu_(z: Tensor, bias: Tensor) -> Tensor:
-    """``relu(z + bias)`` in place, in one pass over ``z`` on the CPU (aten's ``_add_relu_``,
-    which has no CUDA kernel). Not for tensors autograd records."""
-    if z.device.type == "cpu":
+    """``relu(z + bias)`` in place, in one pass over ``z`` for fp32 on the CPU (aten's
+    ``_add_relu_``, which has no CUDA or bf16 kernel). Not for tensors autograd records."""
+    if z.device.type == "cpu" and z.dtype == torch.float32:
         return torch.ops.aten._add_relu_(z, bias)
     return z.add_(bias).relu_()
 

@@ -377,7 +377,9 @@ class SAC:
     def update_critic(self, batch: Batch, metrics: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         if self._explicit():
             with torch.no_grad():
-                loss, q, gs = grads.critic_grads(self, batch, td_target(self, batch))
+                with self._autocast():
+                    target = td_target(self, batch).float()
+                loss, q, gs = grads.critic_grads(self, batch, target)
             for p, g in zip(self._critic_params, gs, strict=True):
                 p.grad = g
             norm = self._apply(self.critic_opt, self._critic_params, metrics)

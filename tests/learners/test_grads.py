@@ -110,10 +110,40 @@ def test_explicit_and_autograd_updates_agree_over_many_steps():
     assert torch.allclose(a.log_alpha, b.log_alpha, atol=1e-6)
 
 
+@pytest.mark.parametrize("name", CONFIGS)
+def test_bf16_gradients_match_autograd_under_autocast(name):
+    """bf16 hidden layers, fp32 output layers, fp32 gradients: as autocast computes them."""
+    sac = _sac(dataclasses.replace(CONFIGS[name], precision="bf16"))
+    batch = _batch(B // 2)
+    with torch.no_grad(), sac._autocast():
+        target = td_target(sac, batch).float()
+    with sac._autocast():
+        q = sac.critic(batch.obs, batch.action)
+        loss = ((q - target) ** 2).mean(dim=1).sum()
+    want = torch.autograd.grad(loss, sac._critic_params)
+    with torch.no_grad():
+        _, got_q, got = grads.critic_grads(sac, batch, target)
+    assert got_q.dtype == torch.float32 and all(g.dtype == torch.float32 for g in got)
+    _close(got, want, rtol=3e-2)
+    torch.manual_seed(7)
+    with sac._autocast():
+        loss, _, _ = actor_loss(sac, batch)
+    want = torch.autograd.grad(loss, sac._actor_params)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        got = grads.actor_grads(sac, batch)[3]
+    _close(got, want, rtol=3e-2)
+    # bf16 is not fp32: the same gradients in fp32 differ by more than rounding noise
+    sac.cfg = dataclasses.replace(sac.cfg, precision="fp32")
+    torch.manual_seed(7)
+    with torch.no_grad():
+        fp32 = grads.actor_grads(sac, batch)[3]
+    assert any(not torch.equal(a, b) for a, b in zip(got, fp32, strict=True))
+
+
 @pytest.mark.parametrize(
     "cfg",
     [
-        SACConfig(precision="bf16"),
         SACConfig(actor_objective="awr"),
         SACConfig(explicit_grads=False),
     ],
