@@ -1,6 +1,8 @@
 """Learner speed: SAC gradient updates per second on one CPU thread, side by side with
 stable-baselines3's ``SAC.train()`` and LeRobot 0.6's SAC update at the same sizes
 (batch 256, [256, 256], 2 critics, obs 60, action 7). Each update includes drawing its batch.
+hilserve's rows use its hand-written gradients (learners/grads.py, the default) and, beside
+them, autograd (``explicit_grads=False``).
 
     .venv/bin/python -m benchmarks.learner_speed [--rounds 5] [--seconds 2]
 """
@@ -114,10 +116,14 @@ def main() -> None:
         ),
         "hilserve default (LayerNorm, BC term)": hilserve_update(),
         "hilserve default, autograd": hilserve_update(explicit_grads=False),
-        "hilserve bf16 autocast (no LN)": hilserve_update(
-            layer_norm=False, bc_alpha=0.0, precision="bf16"
+        "hilserve bf16 (no LN)": hilserve_update(layer_norm=False, bc_alpha=0.0, precision="bf16"),
+        "hilserve bf16 (no LN), autograd+autocast": hilserve_update(
+            layer_norm=False, bc_alpha=0.0, precision="bf16", explicit_grads=False
         ),
-        "hilserve default, bf16 autocast": hilserve_update(precision="bf16"),
+        "hilserve default, bf16": hilserve_update(precision="bf16"),
+        "hilserve default, bf16, autograd+autocast": hilserve_update(
+            precision="bf16", explicit_grads=False
+        ),
         "ceiling: the update's matmuls alone": matmul_floor(),
     }
     res = side_by_side(contenders, "stable-baselines3 SAC.train", args.rounds, args.seconds)
