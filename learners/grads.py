@@ -3,7 +3,7 @@ without autograd.
 
 An SAC update at batch 256 with [256, 256] networks is small: on one CPU core its matrix
 products take ~5 ms, and autograd's graph (hundreds of nodes, each recorded, saved and
-replayed) adds ~1 ms to its ~9 ms (docs/BENCHMARKS.md). Here the forward passes run under
+replayed) adds ~0.7 ms to its ~8.5 ms (measured side by side: docs/BENCHMARKS.md). Here the forward passes run under
 ``no_grad`` and keep only what the backward pass needs; the backward pass is the chain rule,
 layer by layer, with aten's own ReLU and LayerNorm backward kernels. With
 ``precision="bf16"`` the hidden layers run in bf16 and the output layers in fp32, as under
