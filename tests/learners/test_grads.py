@@ -193,3 +193,28 @@ def test_adam_step_defers_to_optimizer_step_for_other_options():
         q.grad = torch.ones(3)
         ref.step()
     assert torch.equal(p, q)
+
+
+def test_gradient_clipping_acts_on_the_hand_written_gradients_as_on_autograds():
+    cfg = SACConfig(max_grad_norm=0.05)
+    a = _sac(cfg)
+    b = copy.deepcopy(a)
+    b.cfg = dataclasses.replace(cfg, explicit_grads=False)
+    batch = _batch(B // 2)
+    torch.manual_seed(0)
+    sa = a.update([batch])
+    torch.manual_seed(0)
+    sb = b.update([batch])
+    # the norms reported are before clipping, and above the limit: clipping happened
+    assert sa.critic_grad_norm > 0.05 and sa.actor_grad_norm > 0.05
+    assert abs(sa.critic_grad_norm - sb.critic_grad_norm) <= 1e-4 * sb.critic_grad_norm
+    for sac in (a, b):  # the gradients the optimizers stepped with were clipped to the limit
+        for params in (sac._critic_params, sac._actor_params):
+            norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params]))
+            assert abs(float(norm) - 0.05) < 1e-4
+    for ga, gb in zip(a._critic_params, b._critic_params, strict=True):
+        assert torch.allclose(ga.grad, gb.grad, rtol=1e-4, atol=1e-9)
+    for pa, pb in zip(
+        [*a._actor_params, *a._critic_params], [*b._actor_params, *b._critic_params], strict=True
+    ):
+        assert torch.allclose(pa, pb, atol=1e-6)
