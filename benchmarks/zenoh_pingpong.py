@@ -23,7 +23,7 @@ import time
 import numpy as np
 import zenoh
 
-from robot_io.link import free_port, open_router, open_session, zenoh_config
+from robot_io.link import free_port, open_router, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -46,16 +46,8 @@ def _subscriber(session, key: str, mode: str):
     return sub, lambda: q.get(timeout=5)
 
 
-def _open(endpoint: str, peer: bool) -> zenoh.Session:
-    """A client of the router, or a peer that also reaches the other peer directly (zenoh's
-    gossip, through the router, tells each peer where the other listens)."""
-    if not peer:
-        return open_session(endpoint)
-    return zenoh.open(zenoh_config("peer", connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
-
-
 def _echo(endpoint: str, mode: str, peer: bool = False, work_s: float = 0.0) -> None:
-    s = _open(endpoint, peer)
+    s = open_session(endpoint, peer=peer)
     pub = s.declare_publisher("pp/b", congestion_control=BLOCK)
     _sub, get = _subscriber(s, "pp/a", mode)
     while (m := get()) != b"stop":
@@ -74,7 +66,7 @@ def round_trip(mode: str, n: int, peer: bool = False, work_s: float = 0.0) -> di
     router = open_router(endpoint)
     p = mp.get_context("spawn").Process(target=_echo, args=(endpoint, mode, peer, work_s))
     p.start()
-    s = _open(endpoint, peer)
+    s = open_session(endpoint, peer=peer)
     pub = s.declare_publisher("pp/a", congestion_control=BLOCK)
     _sub, get = _subscriber(s, "pp/b", "channel" if mode == "spin" else mode)
     time.sleep(2.0)  # the echo process is up and subscribed
