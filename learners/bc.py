@@ -44,9 +44,14 @@ TARGET_LIMIT = 0.98
 |log pi|, without bound."""
 
 
+def bc_target(action: torch.Tensor) -> torch.Tensor:
+    """The demonstrated action as regression target: clamped to +-TARGET_LIMIT."""
+    return action.clamp(-TARGET_LIMIT, TARGET_LIMIT)
+
+
 def bc_errors(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-row sum-over-dimensions squared error against the clamped target."""
-    return ((pred - target.clamp(-TARGET_LIMIT, TARGET_LIMIT)) ** 2).sum(-1)
+    return ((pred - bc_target(target)) ** 2).sum(-1)
 
 
 def bc_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -59,7 +64,7 @@ def bc_nll(actor: TanhGaussianActor, obs: torch.Tensor, target: torch.Tensor) ->
     MSE it also fits the policy's spread to the demonstrations' own, so the exploration of the
     first online episodes looks like the demonstrator rather than like an untrained std."""
     mean, log_std = actor.dist_params(obs)
-    a = target.clamp(-TARGET_LIMIT, TARGET_LIMIT)
+    a = bc_target(target)
     u = torch.atanh(a)
     logp = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(
         -1

@@ -3,12 +3,12 @@ without autograd.
 
 An SAC update at batch 256 with [256, 256] networks is small: on one CPU core its matrix
 products take ~5 ms, and autograd's graph (hundreds of nodes, each recorded, saved and
-replayed) adds ~0.7 ms to its ~8.5 ms (measured side by side: docs/BENCHMARKS.md). Here the forward passes run under
-``no_grad`` and keep only what the backward pass needs; the backward pass is the chain rule,
-layer by layer, with aten's own ReLU and LayerNorm backward kernels. With
-``precision="bf16"`` the hidden layers run in bf16 and the output layers in fp32, as under
-autocast. :func:`supported` says which configurations this covers; the rest take autograd.
-``tests/learners/test_grads.py`` checks every gradient against autograd's.
+replayed) adds ~0.7 ms to its ~8.5 ms (measured side by side: docs/BENCHMARKS.md). Here the
+forward passes run under ``no_grad`` and keep only what the backward pass needs; the
+backward pass is the chain rule, layer by layer, with aten's own ReLU and LayerNorm backward
+kernels. With ``precision="bf16"`` the hidden layers run in bf16 and the output layers in
+fp32, as under autocast. :func:`supported` says which configurations this covers; the rest
+take autograd. ``tests/learners/test_grads.py`` checks every gradient against autograd's.
 
 The tanh-Gaussian's log-prob has a short closed-form gradient: with ``u = mean + std * eps``
 and ``a = tanh(u)``, ``log pi = sum(-eps^2 / 2 - log std) - sum(log(1 - a^2))`` (up to a
@@ -18,20 +18,20 @@ through ``u``.
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 from torch.optim import optimizer as _optimizer
 
-from learners.bc import TARGET_LIMIT
+from learners.bc import bc_target
 from learners.networks import (
-    LOG_STD_MAX,
-    LOG_STD_MIN,
+    LOG_STD_HALF_RANGE,
     CriticEnsemble,
     TanhGaussianActor,
     bias_relu_,
+    squashed_log_std,
+    tanh_gaussian_log_prob,
 )
 
 if TYPE_CHECKING:
@@ -41,7 +41,6 @@ if TYPE_CHECKING:
 _relu_bwd = torch.ops.aten.threshold_backward
 _ln_bwd = torch.ops.aten.native_layer_norm_backward
 _LN_EPS = 1e-5  # F.layer_norm's and nn.LayerNorm's default
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def supported(sac: SAC, bc_only: bool = False) -> bool:
@@ -248,13 +247,12 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     out, saved = _mlp_forward(actor.net, actor.obs_norm(obs), dtype)
     mean, raw = out[:, :adim], out[:, adim:]
     t = torch.tanh(raw)
-    log_std = (t + 1).mul_(0.5 * (LOG_STD_MAX - LOG_STD_MIN)).add_(LOG_STD_MIN)
+    log_std = squashed_log_std(t)
     std = log_std.exp()
     eps = torch.randn_like(mean)  # the same draw as TanhGaussianActor.sample
     u = torch.addcmul(mean, std, eps)
     a = torch.tanh(u)
-    log_jac = (math.log(2) - u - nn.functional.softplus(-2 * u)).mul_(2)
-    logp = (eps.square().mul_(-0.5) - log_std - _HALF_LOG_2PI - log_jac).sum(-1)
+    logp = tanh_gaussian_log_prob(eps, u, log_std)
 
     # Q of the sampled actions through the critics' (fixed) weights, back to the actions.
     params = critic.param_groups()
@@ -275,12 +273,12 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     loss = alpha * logp.mean() - lam * q.mean()
     det = torch.tanh(mean[:k])
     if use_bc:
-        err = det - batch.action[:k].clamp(-TARGET_LIMIT, TARGET_LIMIT)
+        err = det - bc_target(batch.action[:k])
         bc = err.square().sum(-1).mean()
         loss = loss + bc
         gmean[:k] += err.mul_(2.0 / k).mul_(1 - det.square())
     else:
         bc = torch.zeros(())
-    graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(0.5 * (LOG_STD_MAX - LOG_STD_MIN)))
+    graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(LOG_STD_HALF_RANGE))
     grads = _mlp_backward(actor.net, torch.cat([gmean, graw], dim=-1), saved)
     return loss, logp, bc, [grads[p] for p in actor.parameters()]

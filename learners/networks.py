@@ -15,6 +15,21 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # CleanRL / SpinUp bounds for tanh-squashed log std
+LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+
+
+def squashed_log_std(t: Tensor) -> Tensor:
+    """The actor's log std from ``t``, the tanh of its raw log-std output: [-1, 1] mapped
+    onto [LOG_STD_MIN, LOG_STD_MAX]."""
+    return LOG_STD_MIN + LOG_STD_HALF_RANGE * (t + 1)
+
+
+def tanh_gaussian_log_prob(z: Tensor, u: Tensor, log_std: Tensor) -> Tensor:
+    """log pi(tanh(u)) for ``u ~ N(mean, std)``, ``z = (u - mean) / std``: log N(u) minus
+    log|d tanh(u)/du|, the latter in the stable form of SpinUp / CleanRL. Summed over the
+    last dimension."""
+    log_prob = (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
 
 
 def mlp(sizes: Sequence[int], layer_norm: bool = False) -> nn.Sequential:
@@ -123,8 +138,7 @@ class TanhGaussianActor(_Acts, nn.Module):
 
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         mean, log_std = self._out(obs).chunk(2, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        return mean, squashed_log_std(torch.tanh(log_std))
 
     @torch.no_grad()
     def set_std(self, std: float) -> None:
@@ -138,11 +152,8 @@ class TanhGaussianActor(_Acts, nn.Module):
         mean, log_std = self.dist_params(obs)
         std = log_std.exp()
         u = mean + std * torch.randn_like(mean)
-        action = torch.tanh(u)
-        # log N(u) - log|d tanh(u)/du|, the latter in the stable form of SpinUp / CleanRL.
-        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return action, log_prob, torch.tanh(mean)
+        log_prob = tanh_gaussian_log_prob((u - mean) / std, u, log_std)
+        return torch.tanh(u), log_prob, torch.tanh(mean)
 
     def forward(self, obs: Tensor) -> Tensor:
         """Deterministic action tanh(mu(s))."""

@@ -355,8 +355,12 @@ class SAC:
         loss.backward()
         return self._apply(opt, params, metrics)
 
-    def _apply(self, opt, params, metrics: bool) -> Tensor:
-        """Clip (or measure) the gradients in ``.grad`` and take the optimizer step."""
+    def _apply(self, opt, params, metrics: bool, grads_: list[Tensor] | None = None) -> Tensor:
+        """Clip (or measure) the gradients in ``.grad`` (first set to ``grads_``, the
+        hand-written ones, if given) and take the optimizer step."""
+        if grads_ is not None:
+            for p, g in zip(params, grads_, strict=True):
+                p.grad = g
         if self.cfg.max_grad_norm is not None:
             norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
         elif metrics:
@@ -380,9 +384,7 @@ class SAC:
                 with self._autocast():
                     target = td_target(self, batch).float()
                 loss, q, gs = grads.critic_grads(self, batch, target)
-            for p, g in zip(self._critic_params, gs, strict=True):
-                p.grad = g
-            norm = self._apply(self.critic_opt, self._critic_params, metrics)
+            norm = self._apply(self.critic_opt, self._critic_params, metrics, gs)
         else:
             with self._autocast():
                 loss, q = critic_loss(self, batch)
@@ -401,9 +403,7 @@ class SAC:
         if self._explicit(bc_only):
             with torch.no_grad():
                 loss, logp, bc, gs = grads.actor_grads(self, batch)
-            for p, g in zip(self._actor_params, gs, strict=True):
-                p.grad = g
-            norm = self._apply(opt, self._actor_params, metrics)
+            norm = self._apply(opt, self._actor_params, metrics, gs)
         else:
             with self._autocast():
                 loss, logp, bc = actor_loss(self, batch, bc_only)
