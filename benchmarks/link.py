@@ -8,9 +8,15 @@
 - **recorder**: MB/s written, and its cost to actor throughput (recorder on vs off).
 - **link capacity**: transitions/s that one sender process pushes through the router into
   the learner's intake (decode, gap accounting, replay-buffer insert), and how many were lost.
-- **policy inference** at batch 1 beside LeRobot's ``select_action`` for the same network.
+- **policy inference** at batch 1 beside LeRobot's ``select_action`` for the same network,
+  back to back and after a 6 ms idle wait (as in the actor loop).
+- **idle penalty**: ``env.step`` and the policy after a sleep, with and without the CPU
+  latency request (:mod:`robot_io.latency`) that a job's robot and actor hold.
 
-    .venv/bin/python -m benchmarks.link [--steps 1500] [--rounds 3]
+The bare loop and the link rounds hold the same CPU latency request (``--cpu-latency-us``,
+default 0 as in a job); with a request, one more link row and its bare row run without.
+
+    .venv/bin/python -m benchmarks.link [--steps 1500] [--rounds 3] [--cpu-latency-us 0|none]
 """
 
 from __future__ import annotations
@@ -31,10 +37,21 @@ import torch
 from benchmarks.common import machine, print_table, side_by_side
 
 TASK = "lift"
+NO_QOS = ", no CPU latency request"
 
 
-def bare_loop(steps: int) -> float:
-    """Steps/s of env.step(safety(policy(obs))) in one process, resets included."""
+def bare_loop(steps: int, cpu_latency_us: int | None = 0) -> float:
+    """Steps/s of env.step(safety(policy(obs))) in one process, resets included; the policy
+    runs as in the actor process (numpy, :func:`learners.inference.fast_policy`), and the
+    process holds the CPU latency request a job's robot and actor would hold."""
+    from robot_io.latency import CpuLatencyRequest
+
+    with CpuLatencyRequest(cpu_latency_us):
+        return _bare_loop(steps)
+
+
+def _bare_loop(steps: int) -> float:
+    from learners.inference import fast_policy
     from learners.networks import TanhGaussianActor
     from robot_io.safety import SafetyLayer
     from robot_io.tasks import make_env
@@ -42,7 +59,8 @@ def bare_loop(steps: int) -> float:
     env = make_env(TASK)
     spec = env.spec
     torch.manual_seed(0)
-    policy = TanhGaussianActor(spec.obs_dim, spec.action_dim, (256, 256), False).eval()
+    module = TanhGaussianActor(spec.obs_dim, spec.action_dim, (256, 256), False).eval()
+    policy = fast_policy(module, np.random.default_rng(0))
     safety = SafetyLayer(spec)
     t0 = time.perf_counter()
     n, ep = 0, 0
@@ -132,10 +150,11 @@ def link_loop(
     workdir: Path,
     pin: tuple[int, int] | None = None,
     link: str = "client",
+    cpu_latency_us: int | None = 0,
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
     (robot CPU, actor CPU), so neither migrates between cores. ``link``: the job's zenoh
-    sessions (client or peer)."""
+    sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request (None: none)."""
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
@@ -153,7 +172,10 @@ def link_loop(
         task=TASK, steps=steps, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
         eval_every=0, final_sync_timeout_s=5,
     )  # fmt: skip
-    js = JobSpec(job=job, train=TrainConfig(task=TASK), actor=actor_cfg, link=link)
+    js = JobSpec(
+        job=job, train=TrainConfig(task=TASK), actor=actor_cfg, link=link,
+        cpu_latency_us=cpu_latency_us,
+    )  # fmt: skip
     spec_path = workdir / f"{job}.json"
     js.save(spec_path)
     cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
@@ -290,23 +312,90 @@ def link_capacity(batches: int = 1500, n: int = 64) -> dict:
     return res
 
 
-def inference(rounds: int, seconds: float) -> dict:
+def inference(rounds: int, seconds: float, wait_s: float = 0.006, calls: int = 300) -> dict:
+    """Calls/s back to back, side by side; then each contender's median latency per call when
+    every call follows a ``wait_s`` sleep, as in the actor loop (it waits for the robot's
+    env step between calls, and a CPU that has idled that long runs the next call cold)."""
     from benchmarks.peers import lerobot_select_action
+    from learners.inference import fast_policy
     from learners.networks import TanhGaussianActor
 
     torch.manual_seed(0)
     actor = TanhGaussianActor(60, 7, (256, 256), False).eval()
+    fast = fast_policy(actor, np.random.default_rng(0))
     obs = np.random.default_rng(0).standard_normal(60).astype(np.float32)
 
     def ours():
         with torch.inference_mode():
             return actor.act(obs, deterministic=False)
 
-    return side_by_side(
-        {"LeRobot GaussianActorPolicy.select_action": lerobot_select_action(60, 7),
-         "hilserve TanhGaussianActor.act": ours},
-        baseline="LeRobot GaussianActorPolicy.select_action", rounds=rounds, seconds=seconds,
+    contenders = {
+        "LeRobot GaussianActorPolicy.select_action": lerobot_select_action(60, 7),
+        "hilserve TanhGaussianActor.act": ours,
+        "hilserve actor policy (numpy)": lambda: fast.act(obs, False),
+    }
+    out = side_by_side(
+        contenders, baseline="LeRobot GaussianActorPolicy.select_action", rounds=rounds,
+        seconds=seconds,
     )  # fmt: skip
+    for name, fn in contenders.items():
+        lat = []
+        for _ in range(calls):
+            time.sleep(wait_s)
+            t = time.perf_counter()
+            fn()
+            lat.append(time.perf_counter() - t)
+        out[name]["after_wait_ms"] = 1e3 * statistics.median(lat)
+    return out
+
+
+def idle_penalty(calls: int = 300, gaps_ms=(0.0, 1.0, 6.0)) -> dict:
+    """Median time of one ``env.step`` and one policy call (numpy and torch) when each call
+    follows a sleep of ``gap`` ms, as in the lockstep loop, with and without the CPU latency
+    request of :mod:`robot_io.latency`. Gap 0: back to back."""
+    from learners.inference import fast_policy
+    from learners.networks import TanhGaussianActor
+    from robot_io.latency import CpuLatencyRequest
+    from robot_io.tasks import make_env
+
+    env = make_env(TASK)
+    torch.manual_seed(0)
+    module = TanhGaussianActor(env.spec.obs_dim, env.spec.action_dim, (256, 256), False).eval()
+    fast = fast_policy(module, np.random.default_rng(0))
+    obs = env.reset(seed=0)
+    action = np.zeros(env.spec.action_dim, dtype=np.float32)
+
+    def torch_act():
+        with torch.inference_mode():
+            module.act(obs, deterministic=False)
+
+    work = {
+        "env.step": lambda: env.step(action),
+        "policy, numpy": lambda: fast.act(obs, False),
+        "policy, torch": torch_act,
+    }
+    out: dict = {}
+    for us in (None, 0):
+        with CpuLatencyRequest(us) as req:
+            label = (
+                "no request"
+                if us is None
+                else f"{us} us request" + ("" if req.active else " (inactive)")
+            )
+            for name, fn in work.items():
+                for gap in gaps_ms:
+                    ts = []
+                    for i in range(calls):
+                        if gap:
+                            time.sleep(gap / 1e3)
+                        t = time.perf_counter()
+                        fn()
+                        ts.append(time.perf_counter() - t)
+                        if name == "env.step" and i % 100 == 99:
+                            env.reset(seed=i)
+                    out[f"{name}, {label}, after {gap:g} ms"] = 1e3 * statistics.median(ts)
+    env.close()
+    return out
 
 
 def main() -> None:
@@ -314,7 +403,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
-    ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference")
+    ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference idle")
+    ap.add_argument(
+        "--cpu-latency-us",
+        type=lambda v: None if v == "none" else int(v),
+        default=0,
+        help="the CPU latency request of the bare loop and the jobs (none: no request); with "
+        "a request, a peer link+record row and a bare row without one are added",
+    )
     ap.add_argument(
         "--pin",
         action="store_true",
@@ -332,9 +428,18 @@ def main() -> None:
             "calls",
             "LeRobot GaussianActorPolicy.select_action",
         )
-        for r in inf.values():
+        for name, r in inf.items():
             r["ms"] = 1e3 / r["per_s"]
+            print(
+                f"{name}: {r['ms']:.3f} ms back to back, {r['after_wait_ms']:.3f} ms after 6 ms idle (median)"
+            )
         results["inference"] = inf
+    if "idle" not in args.skip:
+        idle = idle_penalty()
+        print("\nIdle penalty: median ms per call after a sleep of the given length")
+        for k, v in idle.items():
+            print(f"  {k:55s} {v:7.3f} ms")
+        results["idle"] = idle
     if "capacity" not in args.skip:
         cap = link_capacity()
         print(
@@ -342,35 +447,46 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
-        variants = [  # name, recorder, pinning, sessions
-            ("link", False, None, "client"),
-            ("link+record", True, None, "client"),
-            ("link+record, peer", True, None, "peer"),
+        # name, recorder, pinning, sessions, CPU latency request (None: none). Each link row
+        # is compared with the bare loop that held the same request ("bare" or NO_QOS).
+        qos = args.cpu_latency_us
+        variants = [
+            ("link", False, None, "client", qos),
+            ("link+record", True, None, "client", qos),
+            ("link+record, peer", True, None, "peer", qos),
         ]
+        if qos is not None:
+            variants += [("link+record, peer" + NO_QOS, True, None, "peer", None)]
         if args.pin:
             variants += [
-                ("link, pinned 0/1", False, (0, 1), "client"),
-                ("link, pinned 0/0", False, (0, 0), "client"),
+                ("link, pinned 0/1", False, (0, 1), "client", qos),
+                ("link, pinned 0/0", False, (0, 0), "client", qos),
             ]
-        rows = {"bare": [], **{v[0]: [] for v in variants}}
+        bares = {"bare": qos, **({"bare" + NO_QOS: None} if qos is not None else {})}
+        rows = {**{b: [] for b in bares}, **{v[0]: [] for v in variants}}
         reports = {v[0]: [] for v in variants}
         for _ in range(args.rounds):
-            rows["bare"].append(bare_loop(args.steps))
-            for name, rec, pin, link in variants:
-                rep = link_loop(args.steps, rec, args.out, pin, link)
+            for name, us in bares.items():
+                rows[name].append(bare_loop(args.steps, us))
+            for name, rec, pin, link, us in variants:
+                rep = link_loop(args.steps, rec, args.out, pin, link, us)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)
         ov = {}
         for name, rates in rows.items():
-            ratios = [r / b for r, b in zip(rates, rows["bare"], strict=True)]
+            base = rows["bare" + NO_QOS] if name.endswith(NO_QOS) else rows["bare"]
+            ratios = [r / b for r, b in zip(rates, base, strict=True)]
             ov[name] = {
                 "per_s": statistics.median(rates),
                 "min_per_s": min(rates),
                 "max_per_s": max(rates),
                 "ratio": statistics.median(ratios),
             }
-        print_table("Actor loop, lift, env steps/s", ov, "steps", "bare")
+        print_table(
+            f"Actor loop, lift, env steps/s (CPU latency request: {qos} us; x bare: against "
+            "the bare loop with the same request)", ov, "steps", "bare",
+        )  # fmt: skip
         for name, reps in reports.items():
             split = step_split(max(reps, key=lambda r: r["steps_per_s"]))
             print(

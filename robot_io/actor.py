@@ -14,6 +14,7 @@ boundary) on the same fixed seeds as :func:`learners.trainer.evaluate`, and a fi
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import Counter
@@ -22,7 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import zenoh
+from torch import nn
 
+from learners.inference import fast_policy
 from robot_io.link import Inbox, Keys, Presence, decode_counted
 from robot_io.messages import (
     ActionCommand,
@@ -202,11 +205,19 @@ def _percentiles(xs: list[float]) -> dict[str, float] | None:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": len(xs)}
 
 
-def load_policy(msg: PolicyWeights):
+def load_policy(msg: PolicyWeights, into: nn.Module | None = None):
+    """The actor module ``msg`` carries. With ``into``, a module of the same configuration,
+    its weights are overwritten in place instead (no module to build: 0.1 ms instead of
+    about 2 ms for the default actor), so views of them, as :mod:`learners.inference`
+    holds, stay valid."""
     from safetensors.torch import load
 
     from learners.networks import build_actor
 
+    if into is not None and getattr(into, "config", lambda: None)() == msg.config:
+        with torch.no_grad():
+            into.load_state_dict(load(msg.data))
+        return into
     actor = build_actor(msg.config)
     actor.load_state_dict(load(msg.data))
     actor.eval().requires_grad_(False)
@@ -240,10 +251,13 @@ class Actor:
             keys.metrics("actor"), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.presence = Presence(session, keys, "actor", index, counters=self.counters)
-        self.policy = None
+        self.policy = None  # what acts: the module, or its numpy form (learners.inference)
+        self._module: nn.Module | None = None
         self.version = 0
         self.swap_latencies: list[float] = []
         self.rng = np.random.default_rng(cfg.seed + 7919 * index)
+        # the policy's exploration noise, one stream across weight swaps
+        self.noise_rng = np.random.default_rng([cfg.seed, index, 1])
         self.train_steps = 0
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
         self._batch: list[tuple] = []
@@ -269,7 +283,9 @@ class Actor:
         msg = self.slot.take(self.version)
         if msg is None:
             return
-        self.policy = load_policy(msg)
+        module = load_policy(msg, into=self._module)
+        if module is not self._module:
+            self._module, self.policy = module, fast_policy(module, self.noise_rng)
         self.version = msg.version
         self.counters["policy_swaps"] += 1
         self.swap_latencies.append(time.time() - msg.stamp)
@@ -301,8 +317,10 @@ class Actor:
     def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         if self.policy is None or (not deterministic and self.train_steps < self.cfg.random_steps):
             return self.rng.uniform(-1.0, 1.0, self.spec.action_dim).astype(np.float32)
-        with torch.inference_mode():
-            return self.policy.act(obs, deterministic=deterministic)
+        if isinstance(self.policy, nn.Module):  # no numpy form (learners.inference)
+            with torch.inference_mode():
+                return self.policy.act(obs, deterministic=deterministic)
+        return self.policy.act(obs, deterministic=deterministic)
 
     # -- episodes -----------------------------------------------------------------------
     def episode(self, episode: int, seed: int, train: bool) -> dict:
@@ -517,14 +535,19 @@ def main(
     index: int = 0,
     realtime: bool = False,
     peer: bool = False,
+    cpu_latency_us: int | None = 0,
 ) -> dict:
+    from robot_io.latency import CpuLatencyRequest
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     torch.set_num_threads(1)
     stop = install_stop_handlers()
+    latency = CpuLatencyRequest(cpu_latency_us)
+    print(f"actor/{index}: {latency.describe()}", file=sys.stderr, flush=True)
     session = open_session(connect, peer=peer)
     actor = Actor(session, Keys(job), cfg, index=index, realtime=realtime)
+    actor.counters["cpu_latency_request"] = int(latency.active)
     state = "stopped"
     try:
         out = actor.run(stop)
@@ -533,3 +556,4 @@ def main(
     finally:
         actor.close(state)
         session.close()
+        latency.close()

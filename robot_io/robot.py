@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import queue
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -306,20 +307,26 @@ def main(
     reward: str = "sparse",
     camera_hz: float = 0.0,
     peer: bool = False,
+    cpu_latency_us: int | None = 0,
 ) -> None:
     import os
 
+    from robot_io.latency import CpuLatencyRequest
     from robot_io.link import open_session
 
     if camera_hz > 0:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless: no X server
     stop = install_stop_handlers()
     env = make_env(task, reward=reward, terminate_on_success=True, offscreen=camera_hz > 0)
+    latency = CpuLatencyRequest(cpu_latency_us)
+    print(f"robot/{index}: {latency.describe()}", file=sys.stderr, flush=True)
     session = open_session(connect, peer=peer)
     server = RobotServer(session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz)
+    server.counters["cpu_latency_request"] = int(latency.active)
     try:
         server.run(stop)
     finally:
         server.close()
         session.close()
         env.close()
+        latency.close()

@@ -47,12 +47,16 @@ class SafetyLayer:
         box = WORKSPACES.get(spec.name, ((-np.inf,) * 3, (np.inf,) * 3))
         self.low = np.asarray(self.cfg.workspace_low or box[0], dtype=np.float64)
         self.high = np.asarray(self.cfg.workspace_high or box[1], dtype=np.float64)
+        self._low, self._high = self.low.tolist(), self.high.tolist()
         self.eef = spec.obs_slices()["robot0_eef_pos"]
         self.action_dim = spec.action_dim
         self.counters: Counter = counters if counters is not None else Counter()
 
     def __call__(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64).copy()
+        # Few numpy calls: the actor runs this once per step, right after waiting for the
+        # robot, when every call runs cold (robot_io.latency); the 3 position dimensions are
+        # plain Python floats.
+        a = np.array(action, dtype=np.float64)  # a copy
         if not self.cfg.enabled:
             return a.astype(np.float32)
         clipped = False
@@ -61,20 +65,23 @@ class SafetyLayer:
             a = np.zeros(self.action_dim)
             clipped = True
         m = self.cfg.max_action
-        lim = np.clip(a, -m, m)
-        if not np.array_equal(lim, a):
+        if a.max() > m or a.min() < -m:
+            np.clip(a, -m, m, out=a)
             self.counters["safety.limit_clips"] += 1
             clipped = True
-        a = lim
-        p = np.asarray(obs, dtype=np.float64)[self.eef]
+        p = np.asarray(obs)[self.eef].tolist()
         s = self.cfg.pos_scale
-        lo = np.minimum((self.low - p) / s, 0.0)  # outside the box: only moves back in
-        hi = np.maximum((self.high - p) / s, 0.0)
-        pos = np.clip(a[:3], lo, hi)
-        if not np.array_equal(pos, a[:3]):
+        moved = False
+        for i in range(3):  # outside the box: only moves back in
+            lo = min((self._low[i] - p[i]) / s, 0.0)
+            hi = max((self._high[i] - p[i]) / s, 0.0)
+            v = a[i]
+            if v < lo or v > hi:
+                a[i] = lo if v < lo else hi
+                moved = True
+        if moved:
             self.counters["safety.workspace_clips"] += 1
             clipped = True
-        a[:3] = pos
         if clipped:
             self.counters["safety.clipped_steps"] += 1
         return a.astype(np.float32)

@@ -229,6 +229,14 @@ def robot(
         float, typer.Option(min=0, help="Publish camera frames this often (0: off).")
     ] = 0.0,
     peer: Annotated[bool, typer.Option(help=PEER_HELP)] = False,
+    cpu_latency_us: Annotated[
+        int,
+        typer.Option(
+            min=-1,
+            help="CPU wake-up latency to ask the kernel for while serving (Linux PM QoS; "
+            "0: idle CPUs poll; -1: no request).",
+        ),
+    ] = 0,
 ) -> None:
     """Serve a simulated robot on the link (observations, commands, reset queries)."""
     from robot_io.robot import main
@@ -237,7 +245,7 @@ def robot(
     _check_pacing(pacing)
     main(
         task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz,
-        peer=peer,
+        peer=peer, cpu_latency_us=None if cpu_latency_us < 0 else cpu_latency_us,
     )  # fmt: skip
 
 
@@ -254,7 +262,10 @@ def actor(
     from service.runner import JobSpec
 
     js = JobSpec.load(spec)
-    out = main(job, connect, js.actor, index=index, realtime=js.pacing == "realtime", peer=peer)
+    out = main(
+        job, connect, js.actor, index=index, realtime=js.pacing == "realtime", peer=peer,
+        cpu_latency_us=js.cpu_latency_us,
+    )  # fmt: skip
     console.print_json(json.dumps(out, default=str))
 
 
@@ -341,7 +352,7 @@ def run(
         Path | None,
         typer.Option(
             help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}, '
-            '"link" (client or peer).'
+            '"link" (client or peer), "cpu_latency_us" (int or null).'
         ),
     ] = None,
     resume: Annotated[
@@ -374,7 +385,7 @@ def run(
     overrides = json.loads(config.read_text()) if config else {}
     actor_over = overrides.pop("actor", {})
     human_cfg = HumanConfig(**overrides.pop("human", {}))
-    extra_keys = ("publish_every", "flush_every_s", "link")
+    extra_keys = ("publish_every", "flush_every_s", "link", "cpu_latency_us")
     extra = {k: overrides.pop(k) for k in extra_keys if k in overrides}
     train_cfg = TrainConfig(
         task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,

@@ -54,10 +54,18 @@ class JobSpec:
     """"peer": robots and actors open zenoh peer sessions and talk directly, one hop
     instead of two through the router, when the router is on this machine (elsewhere they
     stay its clients). "client": everything goes through the router."""
+    cpu_latency_us: int | None = 0
+    """The CPU wake-up latency (microseconds) that the robot and actor processes ask the
+    kernel for while they run (Linux PM QoS, :mod:`robot_io.latency`). 0 keeps idle CPUs
+    polling, so a process that waited for the other one resumes at full speed. None makes
+    no request. Without write access to /dev/cpu_dma_latency the processes run without it
+    and their log says so."""
 
     def __post_init__(self) -> None:
         if self.link not in ("client", "peer"):
             raise ValueError(f"link must be client or peer, not {self.link!r}")
+        if self.cpu_latency_us is not None and self.cpu_latency_us < 0:
+            raise ValueError(f"cpu_latency_us must be >= 0 or null, not {self.cpu_latency_us}")
 
     def to_dict(self) -> dict:
         return {
@@ -72,6 +80,7 @@ class JobSpec:
             "human": asdict(self.human),
             "camera_hz": self.camera_hz,
             "link": self.link,
+            "cpu_latency_us": self.cpu_latency_us,
         }
 
     @classmethod
@@ -117,6 +126,8 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
             "--pacing", spec.pacing, "--reward", spec.train.reward,
             "--camera-hz", str(spec.camera_hz),
         ]  # fmt: skip
+        us = -1 if spec.cpu_latency_us is None else spec.cpu_latency_us
+        cmds[f"robot/{i}"] += ["--cpu-latency-us", str(us)]
     if spec.interventions == "scripted":
         for i in range(spec.num_actors):
             cmds[f"human/{i}"] = [

@@ -100,6 +100,12 @@ class JobSpecIn(BaseModel):
         "hop instead of two through the service's router, when it is on the same machine. "
         "'client': everything goes through the router.",
     )
+    cpu_latency_us: int | None = Field(
+        0, ge=0, le=1_000_000,
+        description="CPU wake-up latency (us) the robot and actor processes ask the kernel for "
+        "(Linux PM QoS, /dev/cpu_dma_latency): 0 keeps idle CPUs polling, so the lockstep "
+        "loop does not slow down after each wait; null makes no request.",
+    )  # fmt: skip
     num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
     seed: int = Field(0, ge=0)
     pacing: Literal["lockstep", "realtime"] = "lockstep"

@@ -52,7 +52,8 @@ def spec_to_runner(
                    num_actors=spec["num_actors"], interventions=spec["interventions"],
                    human=HumanConfig(**spec.get("human", {})),
                    camera_hz=spec.get("camera_hz", 0.0),
-                   link=spec.get("link", "peer"))  # fmt: skip
+                   link=spec.get("link", "peer"),
+                   cpu_latency_us=spec.get("cpu_latency_us", 0))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:

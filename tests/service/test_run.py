@@ -197,3 +197,18 @@ def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_
     assert not any("--peer" in argv for argv in local.values())
     with pytest.raises(ValueError, match="link must be client or peer"):
         JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="direct")
+
+
+def test_robot_processes_get_the_jobs_cpu_latency_request(tmp_path):
+    from service.runner import role_commands
+
+    spec = JobSpec(job="q", train=TrainConfig(task="lift"), actor=ActorConfig())
+    assert spec.cpu_latency_us == 0  # the default: idle CPUs poll while the job runs
+    argv = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)["robot/0"]
+    assert argv[argv.index("--cpu-latency-us") + 1] == "0"
+    spec.cpu_latency_us = None
+    assert JobSpec.from_dict(spec.to_dict()).cpu_latency_us is None
+    argv = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)["robot/0"]
+    assert argv[argv.index("--cpu-latency-us") + 1] == "-1"  # the robot CLI's "no request"
+    with pytest.raises(ValueError, match="cpu_latency_us must be >= 0"):
+        JobSpec(job="q", train=TrainConfig(task="lift"), actor=ActorConfig(), cpu_latency_us=-3)

@@ -1,0 +1,119 @@
+"""Batch-1 policy inference in numpy, for the actor process.
+
+The actor runs its policy once per robot step, right after it has waited several
+milliseconds for the robot's observation. After such a wait the CPU runs cold, and the cost
+of a call grows with the number of operations it dispatches. Measured in
+``benchmarks.link``'s actor loop (lift, 2-core machine), a torch ``act`` took 0.53 ms
+there against 0.10 ms back to back. In a micro-benchmark that sleeps 6 ms before each call,
+torch ``act`` took 0.49 ms and this module's ``act`` 0.12 ms. Back to back, they took 0.10
+ms and 0.016 ms. A torch call dispatches about 25 operators; this module makes three BLAS
+matrix-vector products and a few ufunc calls.
+
+:func:`fast_policy` wraps an actor module when it can and returns the module unchanged
+otherwise. The numpy arrays are views of the module's CPU fp32 tensors, not copies. An
+optimizer step or ``load_state_dict`` on the module, both in place, show through at once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from learners.networks import LOG_STD_HALF_RANGE, LOG_STD_MIN, ResidualActor, TanhGaussianActor
+
+
+def _view(t: torch.Tensor) -> np.ndarray:
+    return t.detach().numpy()
+
+
+def supports(actor: nn.Module) -> bool:
+    """A plain or residual tanh-Gaussian actor whose tensors are fp32 on the CPU."""
+    if isinstance(actor, ResidualActor):
+        return supports(actor.base) and supports(actor.residual)
+    if type(actor) is not TanhGaussianActor:
+        return False
+    return all(
+        t.device.type == "cpu" and t.dtype == torch.float32 for t in actor.state_dict().values()
+    )
+
+
+class NumpyActor:
+    """``act(obs, deterministic)`` of a :class:`TanhGaussianActor`, in numpy.
+
+    The deterministic action is ``tanh(mean)``, as ``TanhGaussianActor.act``; a sample is
+    ``tanh(mean + std * eps)`` with ``eps`` drawn from ``rng``, a numpy Generator (torch's
+    ``act`` draws from torch's RNG instead). It holds views of the module's tensors, so a
+    change to them in place shows through.
+    """
+
+    def __init__(self, actor: TanhGaussianActor, rng: np.random.Generator | None = None):
+        self.action_dim = actor.action_dim
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.loc, self.scale = _view(actor.obs_norm.loc), _view(actor.obs_norm.scale)
+        # (kind, arrays): "linear" (weight (out, in), bias), "ln" (weight, bias, eps), "relu"
+        self.layers: list[tuple] = []
+        for m in actor.net:
+            if isinstance(m, nn.Linear):
+                self.layers.append(("linear", _view(m.weight), _view(m.bias)))
+            elif isinstance(m, nn.LayerNorm):
+                self.layers.append(("ln", _view(m.weight), _view(m.bias), m.eps))
+            elif isinstance(m, nn.ReLU):
+                self.layers.append(("relu",))
+            else:
+                raise TypeError(f"NumpyActor: no numpy form for {type(m).__name__}")
+
+    def _out(self, obs) -> np.ndarray:
+        x = (np.asarray(obs, dtype=np.float32) - self.loc) / self.scale
+        for layer in self.layers:
+            kind = layer[0]
+            if kind == "linear":
+                x = layer[1] @ x
+                x += layer[2]
+            elif kind == "relu":
+                np.maximum(x, 0.0, out=x)
+            else:  # LayerNorm over the features, as torch's (biased variance)
+                _, w, b, eps = layer
+                x = x - x.mean()
+                x *= w / np.sqrt(np.dot(x, x) / x.size + eps)
+                x += b
+        return x
+
+    def mean_std(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """The pre-tanh Gaussian's mean and std (as ``TanhGaussianActor.dist_params``)."""
+        out = self._out(obs)
+        n = self.action_dim
+        log_std = LOG_STD_MIN + LOG_STD_HALF_RANGE * (np.tanh(out[n:]) + 1.0)
+        return out[:n], np.exp(log_std)
+
+    def act(self, obs, deterministic: bool = True) -> np.ndarray:
+        if deterministic:
+            return np.tanh(self._out(obs)[: self.action_dim])
+        mean, std = self.mean_std(obs)
+        eps = self.rng.standard_normal(self.action_dim, dtype=np.float32)
+        return np.tanh(mean + std * eps)
+
+
+class NumpyResidualActor:
+    """``act`` of a :class:`ResidualActor`: the frozen base's deterministic action plus the
+    scaled residual's, clipped to [-1, 1]."""
+
+    def __init__(self, actor: ResidualActor, rng: np.random.Generator | None = None):
+        self.base = NumpyActor(actor.base)
+        self.residual = NumpyActor(actor.residual, rng)
+        self.scale = float(actor.scale)
+
+    def act(self, obs, deterministic: bool = True) -> np.ndarray:
+        b = self.base.act(obs, deterministic=True)
+        r = self.residual.act(obs, deterministic)
+        return np.clip(b + self.scale * r, -1.0, 1.0)
+
+
+def fast_policy(actor: nn.Module, rng: np.random.Generator | None = None):
+    """The numpy form of ``actor`` where :func:`supports` says there is one, else ``actor``
+    itself. Either has ``act(obs, deterministic)``."""
+    if not supports(actor):
+        return actor
+    if isinstance(actor, ResidualActor):
+        return NumpyResidualActor(actor, rng)
+    return NumpyActor(actor, rng)

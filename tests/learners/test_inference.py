@@ -1,0 +1,109 @@
+"""The actor process's numpy policy (learners.inference) against the torch modules."""
+
+import numpy as np
+import pytest
+import torch
+
+from learners.inference import NumpyActor, fast_policy, supports
+from learners.networks import ResidualActor, TanhGaussianActor, set_obs_norm
+
+OBS, ACT = 60, 7
+
+
+def _actor(layer_norm: bool, seed: int = 0) -> TanhGaussianActor:
+    torch.manual_seed(seed)
+    actor = TanhGaussianActor(OBS, ACT, (256, 256), layer_norm).eval()
+    with torch.no_grad():  # weights well away from init, so tanh and LayerNorm matter
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    set_obs_norm([actor], torch.randn(OBS), torch.rand(OBS) + 0.1)
+    return actor
+
+
+# fp32 sums in another order (BLAS gemv against torch's addmm): actions agree to ~4e-5.
+TOL = 1e-4
+
+
+def _obs(n: int = 16) -> np.ndarray:
+    return np.random.default_rng(1).normal(size=(n, OBS)).astype(np.float32)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_deterministic_action_matches_torch(layer_norm):
+    actor = _actor(layer_norm)
+    fast = fast_policy(actor)
+    assert isinstance(fast, NumpyActor)
+    for o in _obs():
+        a = fast.act(o, deterministic=True)
+        assert a.dtype == np.float32 and a.shape == (ACT,)
+        np.testing.assert_allclose(a, actor.act(o, deterministic=True), atol=TOL)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_sample_is_the_tanh_gaussian_of_the_module(layer_norm):
+    actor = _actor(layer_norm)
+    fast = fast_policy(actor, np.random.default_rng(7))
+    noise = np.random.default_rng(7)  # the same stream, to rebuild each sample
+    for o in _obs():
+        a = fast.act(o, deterministic=False)
+        with torch.no_grad():
+            mean, log_std = actor.dist_params(torch.as_tensor(o)[None])
+        eps = noise.standard_normal(ACT, dtype=np.float32)
+        want = torch.tanh(mean + log_std.exp() * torch.as_tensor(eps))[0].numpy()
+        np.testing.assert_allclose(a, want, atol=TOL)
+
+
+def test_views_follow_in_place_updates_of_the_module():
+    actor, other = _actor(False, seed=0), _actor(False, seed=1)
+    fast = fast_policy(actor)
+    o = _obs(1)[0]
+    before = fast.act(o)
+    actor.load_state_dict(other.state_dict())  # in place, as an optimizer step
+    assert not np.allclose(fast.act(o), before)
+    np.testing.assert_allclose(fast.act(o), other.act(o), atol=TOL)
+
+
+def test_residual_actor_matches_torch():
+    base = _actor(False)
+    res = ResidualActor(base, scale=0.2).eval()
+    with torch.no_grad():
+        for p in res.residual.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    fast = fast_policy(res, np.random.default_rng(0))
+    assert not isinstance(fast, torch.nn.Module)
+    for o in _obs():
+        np.testing.assert_allclose(fast.act(o, True), res.act(o, True), atol=TOL)
+        a = fast.act(o, False)
+        assert np.all(np.abs(a - base.act(o)) <= 0.2 + 1e-6)  # within the residual's scale
+
+
+def test_other_modules_stay_torch():
+    actor = _actor(False).double()
+    assert not supports(actor)
+    assert fast_policy(actor) is actor
+
+
+def _weights(actor, version: int):
+    from learners.process import actor_bytes
+    from robot_io.messages import PolicyWeights, decode, encode
+
+    msg = PolicyWeights(
+        seq=version, version=version, config=actor.config(), data=actor_bytes(actor)
+    )
+    return decode(PolicyWeights, encode(msg))  # as the actor receives it
+
+
+def test_a_weight_swap_overwrites_the_running_module_and_its_numpy_form():
+    from robot_io.actor import load_policy
+
+    first, second = _actor(False, seed=0), _actor(False, seed=1)
+    module = load_policy(_weights(first, 1))
+    fast = fast_policy(module)
+    o = _obs(1)[0]
+    np.testing.assert_allclose(fast.act(o), first.act(o), atol=TOL)
+    assert load_policy(_weights(second, 2), into=module) is module  # same shape: in place
+    np.testing.assert_allclose(fast.act(o), second.act(o), atol=TOL)
+    for k, v in module.state_dict().items():
+        assert torch.equal(v, second.state_dict()[k]), k
+    wider = TanhGaussianActor(OBS, ACT, (64, 64))
+    assert load_policy(_weights(wider, 3), into=module) is not module  # another shape: new
