@@ -207,9 +207,9 @@ def _percentiles(xs: list[float]) -> dict[str, float] | None:
 
 def load_policy(msg: PolicyWeights, into: nn.Module | None = None):
     """The actor module ``msg`` carries. With ``into``, a module of the same configuration,
-    its weights are overwritten in place instead (no module to build: 0.1 ms instead of
-    about 2 ms for the default actor), so views of them, as :mod:`learners.inference`
-    holds, stay valid."""
+    its weights are overwritten in place instead, so views of them, as
+    :mod:`learners.inference` holds, stay valid. No module is built: for the default actor,
+    0.22 ms instead of 1.09 ms back to back (and 1.6-1.8 ms a swap inside the actor loop)."""
     from safetensors.torch import load
 
     from learners.networks import build_actor
