@@ -2,12 +2,12 @@
 
 The actor runs its policy once per robot step, right after it has waited several
 milliseconds for the robot's observation. After such a wait the CPU runs cold, and the cost
-of a call grows with the number of operations it dispatches. Measured in
-``benchmarks.link``'s actor loop (lift, 2-core machine), a torch ``act`` took 0.53 ms
-there against 0.10 ms back to back. In a micro-benchmark that sleeps 6 ms before each call,
-torch ``act`` took 0.49 ms and this module's ``act`` 0.12 ms. Back to back, they took 0.10
-ms and 0.016 ms. A torch call dispatches about 25 operators; this module makes three BLAS
-matrix-vector products and a few ufunc calls.
+of a call grows with the number of operations it dispatches. Timed inside the actor loop
+of one ``benchmarks.link`` round (lift, 2-core machine), a torch ``act`` took 0.53 ms, against
+0.10 ms back to back. ``python -m benchmarks.link`` (inference, idle penalty) sleeps 6 ms
+before each call: torch ``act`` took 0.40-0.60 ms there, and this module's ``act`` 0.10-0.13
+ms. Back to back they took 0.11-0.12 ms and 0.016 ms. A torch call dispatches about 25
+operators; this module makes three BLAS matrix-vector products and a few ufunc calls.
 
 :func:`fast_policy` wraps an actor module when it can and returns the module unchanged
 otherwise. The numpy arrays are views of the module's CPU fp32 tensors, not copies. An
