@@ -339,14 +339,23 @@ def inference(rounds: int, seconds: float, wait_s: float = 0.006, calls: int = 3
         seconds=seconds,
     )  # fmt: skip
     for name, fn in contenders.items():
-        lat = []
-        for _ in range(calls):
-            time.sleep(wait_s)
-            t = time.perf_counter()
-            fn()
-            lat.append(time.perf_counter() - t)
-        out[name]["after_wait_ms"] = 1e3 * statistics.median(lat)
+        out[name]["after_wait_ms"] = _median_ms_after_sleep(fn, wait_s, calls)
     return out
+
+
+def _median_ms_after_sleep(fn, sleep_s: float, calls: int, between=None) -> float:
+    """Median ms of ``fn()`` over ``calls`` calls, each after a ``sleep_s`` sleep (0: back to
+    back); ``between(i)``, if given, runs untimed after call ``i``."""
+    ts = []
+    for i in range(calls):
+        if sleep_s:
+            time.sleep(sleep_s)
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+        if between is not None:
+            between(i)
+    return 1e3 * statistics.median(ts)
 
 
 def idle_penalty(calls: int = 300, gaps_ms=(0.0, 1.0, 6.0)) -> dict:
@@ -369,6 +378,10 @@ def idle_penalty(calls: int = 300, gaps_ms=(0.0, 1.0, 6.0)) -> dict:
         with torch.inference_mode():
             module.act(obs, deterministic=False)
 
+    def reset_every_100(i: int) -> None:
+        if i % 100 == 99:
+            env.reset(seed=i)
+
     work = {
         "env.step": lambda: env.step(action),
         "policy, numpy": lambda: fast.act(obs, False),
@@ -383,17 +396,11 @@ def idle_penalty(calls: int = 300, gaps_ms=(0.0, 1.0, 6.0)) -> dict:
                 else f"{us} us request" + ("" if req.active else " (inactive)")
             )
             for name, fn in work.items():
+                between = reset_every_100 if name == "env.step" else None
                 for gap in gaps_ms:
-                    ts = []
-                    for i in range(calls):
-                        if gap:
-                            time.sleep(gap / 1e3)
-                        t = time.perf_counter()
-                        fn()
-                        ts.append(time.perf_counter() - t)
-                        if name == "env.step" and i % 100 == 99:
-                            env.reset(seed=i)
-                    out[f"{name}, {label}, after {gap:g} ms"] = 1e3 * statistics.median(ts)
+                    out[f"{name}, {label}, after {gap:g} ms"] = _median_ms_after_sleep(
+                        fn, gap / 1e3, calls, between
+                    )
     env.close()
     return out
 

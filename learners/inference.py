@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learners.networks import LOG_STD_HALF_RANGE, LOG_STD_MIN, ResidualActor, TanhGaussianActor
+from learners.networks import ResidualActor, TanhGaussianActor, squashed_log_std
 
 
 def _view(t: torch.Tensor) -> np.ndarray:
@@ -83,8 +83,7 @@ class NumpyActor:
         """The pre-tanh Gaussian's mean and std (as ``TanhGaussianActor.dist_params``)."""
         out = self._out(obs)
         n = self.action_dim
-        log_std = LOG_STD_MIN + LOG_STD_HALF_RANGE * (np.tanh(out[n:]) + 1.0)
-        return out[:n], np.exp(log_std)
+        return out[:n], np.exp(squashed_log_std(np.tanh(out[n:])))
 
     def act(self, obs, deterministic: bool = True) -> np.ndarray:
         if deterministic:

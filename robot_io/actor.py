@@ -214,7 +214,7 @@ def load_policy(msg: PolicyWeights, into: nn.Module | None = None):
 
     from learners.networks import build_actor
 
-    if into is not None and getattr(into, "config", lambda: None)() == msg.config:
+    if into is not None and into.config() == msg.config:
         with torch.no_grad():
             into.load_state_dict(load(msg.data))
         return into
