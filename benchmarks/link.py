@@ -188,6 +188,9 @@ def link_loop(
             procs.append(subprocess.Popen(cmds[name], **quiet, preexec_fn=_on_cpu(cpu)))
             while monitor.state(name) != "alive":
                 time.sleep(0.05)
+        names = [n for n in ("robot/0", "recorder/0") if n != "recorder/0" or record]
+        time.sleep(0.6)  # a heartbeat with each idle process's usage before the actor starts
+        before = {n: monitor.heartbeat(n).counters for n in names}
         out = subprocess.run(
             cmds["actor/0"], capture_output=True, text=True, check=True,
             preexec_fn=_on_cpu(pin[1] if pin else None),
@@ -196,6 +199,10 @@ def link_loop(
         time.sleep(0.6)  # one more robot heartbeat, with its counters
         hb = monitor.heartbeat("robot/0")
         report["robot_counters"] = dict(hb.counters) if hb else {}
+        report["usage"] = {"actor/0": report["train_usage"]}
+        for n in names:
+            after = monitor.heartbeat(n).counters
+            report["usage"][n] = {k: after[k] - before[n][k] for k in report["train_usage"]}
     finally:
         for p in procs:
             p.terminate()
@@ -236,6 +243,15 @@ def step_split(report: dict) -> dict[str, float]:
         "robot other": wait - env - cmd - obs,
         "actor own + resets": per_step - wait,
     }
+
+
+def usage_per_step(report: dict) -> dict[str, dict[str, float]]:
+    """Each process's CPU ms and context switches per env step of a link round (the actor's
+    over its training loop; the robot's and the recorder's from their heartbeats just
+    before the actor started and just after it ended). Switches are counts, so they do not
+    vary with the machine's load as timings do."""
+    n = max(report["train_steps"], 1)
+    return {name: {k: v / n for k, v in u.items()} for name, u in report.get("usage", {}).items()}
 
 
 def _sender(endpoint: str, job: str, batches: int, n: int) -> None:
@@ -460,6 +476,7 @@ def main() -> None:
         variants = [
             ("link", False, None, "client", qos),
             ("link+record", True, None, "client", qos),
+            ("link, peer", False, None, "peer", qos),
             ("link+record, peer", True, None, "peer", qos),
         ]
         if qos is not None:
@@ -502,15 +519,29 @@ def main() -> None:
             )
             for r in reps:
                 r["step_split_ms"] = step_split(r)
-        rec_cost = [
-            1 - a["steps_per_s"] / b["steps_per_s"]
-            for a, b in zip(reports["link+record"], reports["link"], strict=True)
-        ]
+                r["usage_per_step"] = usage_per_step(r)
+        print("\nPer env step, median of rounds: CPU ms / context switches of each process")
+        for name, reps in reports.items():
+            per = [r["usage_per_step"] for r in reps]
+            cells = [
+                f"{p} {statistics.median(u[p]['cpu_ms'] for u in per):.2f} ms / "
+                f"{statistics.median(u[p]['ctx_switches'] for u in per):.1f}"
+                for p in per[0]
+            ]
+            print(f"  {name}: " + ", ".join(cells))
+        rec_cost = {}
+        for link in ("", ", peer"):
+            rec_cost[link or ", client"] = [
+                1 - a["steps_per_s"] / b["steps_per_s"]
+                for a, b in zip(reports["link+record" + link], reports["link" + link], strict=True)
+            ]
         lat = [r["swap_latency_ms"] for rs in reports.values() for r in rs if r["swap_latency_ms"]]
-        mb = [r["mcap_mb_per_s"] for r in reports["link+record"]]
-        print(
-            f"\nRecorder: {statistics.median(mb):.2f} MB/s written; throughput cost {statistics.median(rec_cost):+.1%} (median of rounds: {[f'{c:+.1%}' for c in rec_cost]})"
-        )
+        mb = [r["mcap_mb_per_s"] for r in reports["link+record, peer"]]
+        print(f"\nRecorder: {statistics.median(mb):.2f} MB/s written")
+        for link, cost in rec_cost.items():
+            print(
+                f"  throughput cost{link}: {statistics.median(cost):+.1%} (rounds: {[f'{c:+.1%}' for c in cost]})"
+            )
         print(
             f"Weights swap latency (publish -> in use): p50 {statistics.median([x['p50'] for x in lat]):.1f} ms, p99 {max(x['p99'] for x in lat):.1f} ms (worst round), {sum(x['n'] for x in lat)} swaps"
         )

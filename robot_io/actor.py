@@ -26,7 +26,7 @@ import zenoh
 from torch import nn
 
 from learners.inference import fast_policy
-from robot_io.link import Inbox, Keys, Presence, decode_counted
+from robot_io.link import Inbox, Keys, Presence, decode_counted, process_usage
 from robot_io.messages import (
     ActionCommand,
     Metrics,
@@ -481,7 +481,7 @@ class Actor:
         next_eval = cfg.eval_every or None
         ep_base = train_seed_base(cfg.seed, self.index)  # the trainer's seeds
         episode = self.train_steps  # after a restart: fresh episode numbers and seeds
-        t0 = time.time()
+        t0, usage0 = time.time(), process_usage()
         while self.train_steps < cfg.steps and not stop.is_set():
             row = self.episode(episode, ep_base + episode, train=True)
             episode += 1
@@ -499,6 +499,7 @@ class Actor:
                     next_eval += cfg.eval_every
         self.flush()
         train_wall = time.time() - t0
+        usage = {k: v - usage0[k] for k, v in process_usage().items()}
         if stop.is_set():
             return {"stopped": True, "train_steps": self.train_steps}
         self.presence.beat("syncing")
@@ -512,6 +513,7 @@ class Actor:
             "episodes": episode,
             "train_wall_s": train_wall,
             "steps_per_s": self.train_steps / max(train_wall, 1e-9),
+            "train_usage": usage,  # this process's CPU ms and context switches while training
             "final_eval": final,
             "synced": synced,
             "policy_swaps": len(self.swap_latencies),

@@ -82,9 +82,15 @@ def zenoh_config(
     mode: str = "client", connect: list[str] | None = None, listen: list[str] | None = None
 ) -> zenoh.Config:
     """A zenoh config with multicast scouting off (jobs on one host must not find each
-    other by accident): ``client`` sessions connect to ``connect``; a ``router`` listens."""
+    other by accident): ``client`` sessions connect to ``connect``; a ``router`` listens.
+
+    A ``peer`` stamps what it puts with its zenoh (HLC) timestamp, as the router stamps a
+    client's messages: the recorder logs that time. Peers are local to the router's
+    machine (:func:`open_session`), so their clocks are the router's."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
+    if mode == "peer":
+        conf.insert_json5("timestamping/enabled", "true")
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -187,8 +193,21 @@ class Inbox[M: Message]:
         self._sub.undeclare()
 
 
+def process_usage() -> dict[str, int]:
+    """This process's CPU time (ms, user + system) and context switches (voluntary and
+    not) so far, all threads: what each heartbeat reports beside the process's counters."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "cpu_ms": int((ru.ru_utime + ru.ru_stime) * 1e3),
+        "ctx_switches": ru.ru_nvcsw + ru.ru_nivcsw,
+    }
+
+
 class Presence:
-    """A liveliness token plus heartbeats sent from the caller's loop via :meth:`beat`."""
+    """A liveliness token plus heartbeats sent from the caller's loop via :meth:`beat`.
+    Each heartbeat carries the process's counters and its :func:`process_usage`."""
 
     def __init__(
         self,
@@ -223,7 +242,7 @@ class Presence:
             pid=os.getpid(),
             state=self.state,
             period_s=self.period_s,
-            counters={k: int(v) for k, v in self.counters.items()},
+            counters={**{k: int(v) for k, v in self.counters.items()}, **process_usage()},
         )
         self._pub.put(encode(hb))
 

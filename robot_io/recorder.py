@@ -1,13 +1,23 @@
 """The MCAP recorder: every message under ``hil/<job>/**``, payloads copied as they came.
 
-One writer thread owns the :class:`mcap.writer.Writer` (it is not thread-safe) and is fed
-by a queue that the zenoh callback fills. Files are chunked and zstd-compressed; every
-channel has the JSON Schema of its message type (Foxglove reads them as ``jsonschema``);
-each file opens with a ``hilserve`` metadata record (job, task, versions, job spec).
+The subscriber hands samples to a zenoh FIFO channel (in Rust, no Python per message); one
+writer thread owns the :class:`mcap.writer.Writer` (it is not thread-safe) and drains the
+channel every ``drain_every_s`` seconds. Waking Python for every message, as a callback
+does, cost the job's robot and actor more than the writing itself: see "The zenoh link" in
+docs/BENCHMARKS.md. Files are chunked and zstd-compressed; every channel has the JSON Schema
+of its message type (Foxglove reads them as ``jsonschema``); each file opens with a
+``hilserve`` metadata record (job, task, versions, job spec).
+
+Times: a message's log time (and publish time) is its zenoh timestamp, taken when it entered
+the link: by the sending peer session (peers on one machine stamp what they put, see
+:func:`robot_io.link.zenoh_config`) or by the router for a client's message. A message with
+no timestamp gets the time it was drained. Within a drain, messages are written in
+timestamp order.
 
 Durability: the writer closes the open chunk every ``flush_every_s`` seconds, so a
 ``kill -9`` loses at most the last seconds; every earlier chunk is complete and readable.
-Files rotate at ``rotate_bytes`` or ``rotate_s``.
+Files rotate at ``rotate_bytes`` or ``rotate_s``. The channel holds up to ``capacity``
+messages; a writer stalled that long (a full disk) holds back the link, it never drops.
 
 Weights are not logged in full every time: each policy message becomes a
 :class:`PolicyVersion` on ``<job>/policy/version``; the full weights are kept for version 1
@@ -18,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import queue
 import re
 import threading
 import time
@@ -156,6 +165,12 @@ class McapSink:
         self._close()
 
 
+def _ns(sample: zenoh.Sample, now_ns: int) -> int:
+    """The sample's zenoh timestamp in ns since the epoch, or ``now_ns`` when it has none."""
+    ts = sample.timestamp
+    return now_ns if ts is None else ts.get_time_as_ntp64().as_nanos()
+
+
 class Recorder:
     def __init__(
         self,
@@ -168,31 +183,27 @@ class Recorder:
         flush_every_s: float = 2.0,
         chunk_size: int = 1024 * 1024,
         weights_every_s: float = 300.0,
+        drain_every_s: float = 0.05,
+        capacity: int = 1 << 16,
     ):
         self.keys = keys
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.flush_every_s = flush_every_s
         self.weights_every_s = weights_every_s
+        self.drain_every_s = drain_every_s
         self.counters: Counter = Counter()
         meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in (metadata or {}).items()}
         meta.setdefault("job", keys.job)
         meta.setdefault("versions", json.dumps(_versions()))
         self.sink = McapSink(self.out, keys.job, meta, rotate_bytes, rotate_s, chunk_size)
-        self.q: queue.Queue = queue.Queue()
         self._last_weights = -1e18
         self._stop = threading.Event()
         self._error: BaseException | None = None
+        self._sub = session.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(capacity))
         self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
         self._thread.start()
-        self._sub = session.declare_subscriber(keys.all, self._on_sample)
         self.presence = Presence(session, keys, "recorder", 0, counters=self.counters)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        ts = sample.timestamp
-        pub_ns = ts.get_time().timestamp() * 1e9 if ts is not None else None
-        now = time.time_ns()
-        self.q.put((str(sample.key_expr), sample.payload.to_bytes(), now, int(pub_ns or now)))
 
     def _write(self, key: str, payload: bytes, log_ns: int, pub_ns: int) -> None:
         if key == self.keys.policy:
@@ -218,21 +229,35 @@ class Recorder:
             return
         self.sink.write(key, payload, log_ns, pub_ns)
 
+    def drain(self) -> int:
+        """Write every sample waiting in the channel, in timestamp order; how many."""
+        now = time.time_ns()
+        batch = []
+        while (sample := self._sub.try_recv()) is not None:
+            batch.append((_ns(sample, now), str(sample.key_expr), sample.payload.to_bytes()))
+        batch.sort(key=lambda m: m[0])
+        for t, key, payload in batch:
+            self._write(key, payload, t, t)
+        if batch:
+            self.counters["messages"] += len(batch)
+            self.counters["drain_max"] = max(self.counters["drain_max"], len(batch))
+            # how far behind the link the log is: age of the newest message just written
+            self.counters["lag_ms"] = max(0, (time.time_ns() - batch[-1][0]) // 1_000_000)
+        return len(batch)
+
     def _loop(self) -> None:
         last_flush = time.monotonic()
         try:
-            while not (self._stop.is_set() and self.q.empty()):
-                try:
-                    item = self.q.get(timeout=0.1)
-                except queue.Empty:
-                    item = None
-                if item is not None:
-                    self._write(*item)
-                    self.counters["messages"] += 1
+            while True:
+                stopping = self._stop.is_set()
+                self.drain()
+                if stopping:
+                    break
                 if time.monotonic() - last_flush >= self.flush_every_s:
                     self.sink.flush()
                     self.counters["flushes"] += 1
                     last_flush = time.monotonic()
+                self._stop.wait(self.drain_every_s)
         except BaseException as e:  # reported by run() through the heartbeat state
             self._error = e
         finally:
@@ -243,14 +268,14 @@ class Recorder:
         while not stop.is_set():
             if not self._thread.is_alive():
                 raise RuntimeError(f"MCAP writer thread died: {self._error!r}")
-            self.counters["queued"] = self.q.qsize()
             self.presence.beat()
             stop.wait(0.1)
 
     def close(self) -> list[Path]:
-        self._sub.undeclare()
+        """Write what has arrived, close the files, then stop listening."""
         self._stop.set()
         self._thread.join()
+        self._sub.undeclare()
         self.presence.close()
         if self._error is not None:
             raise RuntimeError(f"MCAP writer failed: {self._error!r}")
@@ -267,12 +292,19 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def main(job: str, connect: str, out_dir: str, metadata: dict | None = None, **kw) -> None:
+def main(
+    job: str,
+    connect: str,
+    out_dir: str,
+    metadata: dict | None = None,
+    peer: bool = False,
+    **kw,
+) -> None:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     stop = install_stop_handlers()
-    session = open_session(connect)
+    session = open_session(connect, peer=peer)
     rec = Recorder(session, Keys(job), out_dir, metadata, **kw)
     try:
         rec.run(stop)

@@ -5,8 +5,8 @@ bridge, a new actor or learner under test, the recorder itself) without the robo
 actor or the learner; under another job name it runs next to live jobs without touching them.
 
 What is sent: the recorded payloads, byte for byte, on their recorded topics (or renamed
-from ``hil/<job>/...`` to ``hil/<new job>/...``), in file order, which is the recorder's
-arrival order. Message ``i`` is sent at ``t0 + (log_time_i - log_time_0) / speed``: every
+from ``hil/<job>/...`` to ``hil/<new job>/...``), in file order (the recorder writes what
+arrived in timestamp order). Message ``i`` is sent at ``t0 + (log_time_i - log_time_0) / speed``: every
 send is scheduled from the start of the pass, never from the previous send, so a late send
 does not delay the ones after it. A sleep gets within :data:`SPIN_S` of the deadline and a
 spin does the rest. A log time before the previous one (the recorder's wall clock stepped

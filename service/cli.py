@@ -315,6 +315,13 @@ def record(
     rotate_mb: Annotated[float, typer.Option(help="Start a new file after this size.")] = 512,
     rotate_s: Annotated[float, typer.Option(help="... or after this long (0: never).")] = 0,
     flush_every_s: Annotated[float, typer.Option(help="Close the open chunk this often.")] = 2.0,
+    peer: Annotated[
+        bool,
+        typer.Option(
+            help="Open a zenoh peer session (router on this machine): the job's peers send "
+            "to the recorder directly, not through the router."
+        ),
+    ] = False,
 ) -> None:
     """Record every message of a job to chunked, zstd-compressed MCAP."""
     from robot_io.recorder import main
@@ -325,7 +332,7 @@ def record(
         meta = {"job_spec": json.dumps(d), "task": d["train"]["task"]}
     main(
         job, connect, str(out), meta, rotate_bytes=int(rotate_mb * 1024 * 1024),
-        rotate_s=rotate_s or None, flush_every_s=flush_every_s,
+        rotate_s=rotate_s or None, flush_every_s=flush_every_s, peer=peer,
     )  # fmt: skip
 
 

@@ -137,7 +137,7 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
         cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
     if spec.link == "peer" and is_loopback(connect):
         for name, argv in cmds.items():
-            if name.startswith(("robot/", "actor/")):
+            if name.startswith(("robot/", "actor/", "recorder/")):
                 argv.append("--peer")
     return cmds
 

@@ -109,3 +109,42 @@ def test_rotation_by_size_keeps_every_file_readable(router, tmp_path):
                     assert schema.name == "hilserve.Observation"
                     steps.append(decode(Observation, msg.data).step)
     assert steps == list(range(n))
+
+
+def test_log_time_is_when_each_message_entered_the_link(router, tmp_path):
+    """Drained only once a second, messages still get their own times: a peer's stamp
+    (taken by its put) or the router's (taken on arrival) for a client's message."""
+    endpoint, _ = router
+    keys = Keys("stamps")
+    rec_session = open_session(endpoint, peer=True)
+    rec = Recorder(rec_session, keys, tmp_path, drain_every_s=1.0)
+    peer, client = open_session(endpoint, peer=True), open_session(endpoint)
+    pubs = {0: peer.declare_publisher(keys.obs(0)), 1: client.declare_publisher(keys.obs(1))}
+    time.sleep(1.0)
+    sent = {}  # (robot, step) -> (ns before put, ns after put)
+    for i in range(5):
+        for robot, pub in pubs.items():
+            t = time.time_ns()
+            pub.put(encode(Observation(episode=0, step=i, obs=[0.0] * 42)))
+            sent[robot, i] = (t, time.time_ns())
+        time.sleep(0.1)
+    time.sleep(0.3)
+    files = rec.close()
+    for p in pubs.values():
+        p.undeclare()
+    for s in (peer, client, rec_session):
+        s.close()
+    got, times = {}, []
+    with open(files[0], "rb") as fh:
+        for _, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
+            times.append(msg.log_time)
+            if channel.topic.endswith("/obs"):
+                robot = int(channel.topic.split("/")[3])
+                got[robot, decode(Observation, msg.data).step] = msg
+    assert got.keys() == sent.keys()
+    for (robot, i), (before, after) in sent.items():
+        m = got[robot, i]
+        assert m.publish_time == m.log_time
+        slack = 1_000_000 if robot == 0 else 50_000_000  # the router stamps on arrival
+        assert before <= m.log_time <= after + slack, (robot, i, m.log_time - before)
+    assert times == sorted(times)  # written in timestamp order

@@ -188,7 +188,11 @@ def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_
 
     spec = JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="peer")
     local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
-    assert {n for n, argv in local.items() if "--peer" in argv} == {"robot/0", "actor/0"}
+    assert {n for n, argv in local.items() if "--peer" in argv} == {
+        "robot/0",
+        "actor/0",
+        "recorder/0",
+    }
     remote = role_commands(tmp_path / "job.json", spec, "tcp/10.0.0.5:7447", tmp_path)
     assert not any("--peer" in argv for argv in remote.values())  # peers advertise loopback
     assert JobSpec.from_dict(spec.to_dict()).link == "peer"
