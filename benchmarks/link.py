@@ -38,6 +38,7 @@ from benchmarks.common import machine, print_table, side_by_side
 
 TASK = "lift"
 NO_QOS = ", no CPU latency request"
+RX2 = ", zenoh's default 2 receive workers"
 
 
 def bare_loop(steps: int, cpu_latency_us: int | None = 0) -> float:
@@ -151,10 +152,12 @@ def link_loop(
     pin: tuple[int, int] | None = None,
     link: str = "client",
     cpu_latency_us: int | None = 0,
+    zenoh_runtime: str | None = None,
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
     (robot CPU, actor CPU), so neither migrates between cores. ``link``: the job's zenoh
-    sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request (None: none)."""
+    sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request (None: none).
+    ``zenoh_runtime``: a ``ZENOH_RUNTIME`` for the processes instead of hilserve's."""
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
@@ -181,10 +184,11 @@ def link_loop(
     cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
     procs = []
     logdir = workdir / job / "logs"
+    env = {**os.environ, **({"ZENOH_RUNTIME": zenoh_runtime} if zenoh_runtime else {})}
     try:
         for name in (["recorder/0"] if record else []) + ["robot/0"]:
             cpu = pin[0] if pin and name == "robot/0" else None
-            quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+            quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
             procs.append(subprocess.Popen(cmds[name], **quiet, preexec_fn=_on_cpu(cpu)))
             while monitor.state(name) != "alive":
                 time.sleep(0.05)
@@ -192,7 +196,7 @@ def link_loop(
         time.sleep(0.6)  # a heartbeat with each idle process's usage before the actor starts
         before = {n: monitor.heartbeat(n).counters for n in names}
         out = subprocess.run(
-            cmds["actor/0"], capture_output=True, text=True, check=True,
+            cmds["actor/0"], capture_output=True, text=True, check=True, env=env,
             preexec_fn=_on_cpu(pin[1] if pin else None),
         )  # fmt: skip
         report = json.loads(out.stdout[out.stdout.index("{") :])
@@ -470,21 +474,23 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
-        # name, recorder, pinning, sessions, CPU latency request (None: none). Each link row
-        # is compared with the bare loop that held the same request ("bare" or NO_QOS).
+        # name, recorder, pinning, sessions, CPU latency request (None: none), ZENOH_RUNTIME
+        # (None: hilserve's). Each link row is compared with the bare loop that held the same
+        # request ("bare" or NO_QOS).
         qos = args.cpu_latency_us
         variants = [
-            ("link", False, None, "client", qos),
-            ("link+record", True, None, "client", qos),
-            ("link, peer", False, None, "peer", qos),
-            ("link+record, peer", True, None, "peer", qos),
+            ("link", False, None, "client", qos, None),
+            ("link+record", True, None, "client", qos, None),
+            ("link, peer", False, None, "peer", qos, None),
+            ("link+record, peer", True, None, "peer", qos, None),
+            ("link+record, peer" + RX2, True, None, "peer", qos, "(rx: (worker_threads: 2))"),
         ]
         if qos is not None:
-            variants += [("link+record, peer" + NO_QOS, True, None, "peer", None)]
+            variants += [("link+record, peer" + NO_QOS, True, None, "peer", None, None)]
         if args.pin:
             variants += [
-                ("link, pinned 0/1", False, (0, 1), "client", qos),
-                ("link, pinned 0/0", False, (0, 0), "client", qos),
+                ("link, pinned 0/1", False, (0, 1), "client", qos, None),
+                ("link, pinned 0/0", False, (0, 0), "client", qos, None),
             ]
         bares = {"bare": qos, **({"bare" + NO_QOS: None} if qos is not None else {})}
         rows = {**{b: [] for b in bares}, **{v[0]: [] for v in variants}}
@@ -492,8 +498,8 @@ def main() -> None:
         for _ in range(args.rounds):
             for name, us in bares.items():
                 rows[name].append(bare_loop(args.steps, us))
-            for name, rec, pin, link, us in variants:
-                rep = link_loop(args.steps, rec, args.out, pin, link, us)
+            for name, rec, pin, link, us, runtime in variants:
+                rep = link_loop(args.steps, rec, args.out, pin, link, us, runtime)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)

@@ -103,6 +103,31 @@ def test_peer_sessions_are_only_for_a_router_on_this_machine():
         open_session("tcp/10.1.2.3:7447", peer=True)
 
 
+RX_THREADS = """
+import os, sys, time
+from robot_io.link import open_session
+s = open_session(sys.argv[1])
+time.sleep(0.3)
+task = f"/proc/{os.getpid()}/task"
+names = [open(f"{task}/{t}/comm").read().strip() for t in os.listdir(task)]
+print(sum(n.startswith("rx-") for n in names))
+s.close()
+"""
+
+
+@pytest.mark.parametrize(("preset", "expected"), [(None, 1), ("(rx: (worker_threads: 3))", 3)])
+def test_processes_run_one_zenoh_receive_worker_unless_told_otherwise(router, preset, expected):
+    endpoint, _ = router
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if preset:
+        env["ZENOH_RUNTIME"] = preset
+    out = subprocess.run(
+        [sys.executable, "-c", RX_THREADS, endpoint], env=env, capture_output=True, text=True,
+        check=True, timeout=60,
+    )  # fmt: skip
+    assert int(out.stdout.split()[-1]) == expected  # zenoh's own default is 2
+
+
 def test_malformed_reset_query_gets_an_error_reply(router, robot_server):
     endpoint, _ = router
     server = robot_server("lockstep")
