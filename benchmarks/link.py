@@ -185,28 +185,27 @@ def link_loop(
     procs = []
     logdir = workdir / job / "logs"
     env = {**os.environ, **({"ZENOH_RUNTIME": zenoh_runtime} if zenoh_runtime else {})}
+    started = (["recorder/0"] if record else []) + ["robot/0"]
     try:
-        for name in (["recorder/0"] if record else []) + ["robot/0"]:
+        for name in started:
             cpu = pin[0] if pin and name == "robot/0" else None
             quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
             procs.append(subprocess.Popen(cmds[name], **quiet, preexec_fn=_on_cpu(cpu)))
             while monitor.state(name) != "alive":
                 time.sleep(0.05)
-        names = [n for n in ("robot/0", "recorder/0") if n != "recorder/0" or record]
         time.sleep(0.6)  # a heartbeat with each idle process's usage before the actor starts
-        before = {n: monitor.heartbeat(n).counters for n in names}
+        before = {n: monitor.heartbeat(n).counters for n in started}
         out = subprocess.run(
             cmds["actor/0"], capture_output=True, text=True, check=True, env=env,
             preexec_fn=_on_cpu(pin[1] if pin else None),
         )  # fmt: skip
         report = json.loads(out.stdout[out.stdout.index("{") :])
-        time.sleep(0.6)  # one more robot heartbeat, with its counters
-        hb = monitor.heartbeat("robot/0")
-        report["robot_counters"] = dict(hb.counters) if hb else {}
+        time.sleep(0.6)  # one more heartbeat of each, with its counters and usage
+        after = {n: monitor.heartbeat(n).counters for n in started}
+        report["robot_counters"] = dict(after["robot/0"])
         report["usage"] = {"actor/0": report["train_usage"]}
-        for n in names:
-            after = monitor.heartbeat(n).counters
-            report["usage"][n] = {k: after[k] - before[n][k] for k in report["train_usage"]}
+        for n in started:
+            report["usage"][n] = {k: after[n][k] - before[n][k] for k in report["train_usage"]}
     finally:
         for p in procs:
             p.terminate()

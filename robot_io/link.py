@@ -28,9 +28,10 @@ from robot_io.messages import DecodeError, Heartbeat, Message, decode, encode
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 """zenoh's thread pools for every hilserve process, unless ``ZENOH_RUNTIME`` is set already:
 one receive worker instead of zenoh's default two. The callbacks that run there need the GIL
-anyway, and a second worker only added wake-ups: measured 7.8 against 9.3 context switches
-per env step in the robot, 9.5 against 11.2 in the actor (docs/BENCHMARKS.md). zenoh reads
-the variable once per process, when its first pool starts (the first session opened), not at import."""
+anyway, and a second worker only added wake-ups: 7.6 against 9.0 context switches per env
+step in the robot, 9.3 against 11.1 in the actor (the 2026-12-16 run of `benchmarks.link`,
+docs/BENCHMARKS.md). zenoh reads the variable once per process, when its first pool starts
+(the first session opened), not at import."""
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 DEFAULT_PORT = 7447

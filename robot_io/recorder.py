@@ -205,13 +205,14 @@ class Recorder:
         self._thread.start()
         self.presence = Presence(session, keys, "recorder", 0, counters=self.counters)
 
-    def _write(self, key: str, payload: bytes, log_ns: int, pub_ns: int) -> None:
+    def _write(self, key: str, payload: bytes, t_ns: int) -> None:
+        """Log one message at ``t_ns`` (its log and publish time)."""
         if key == self.keys.policy:
             try:
                 w = decode(PolicyWeights, payload)
             except DecodeError:
                 self.counters["malformed_policy"] += 1
-                self.sink.write(key, payload, log_ns, pub_ns)
+                self.sink.write(key, payload, t_ns, t_ns)
                 return
             stub = PolicyVersion(
                 seq=w.seq,
@@ -222,12 +223,12 @@ class Recorder:
                 updates=w.updates,
                 transitions_seen=w.transitions_seen,
             )
-            self.sink.write(f"{key}/version", encode(stub), log_ns, pub_ns)
+            self.sink.write(f"{key}/version", encode(stub), t_ns, t_ns)
             if w.version == 1 or time.monotonic() - self._last_weights >= self.weights_every_s:
                 self._last_weights = time.monotonic()
-                self.sink.write(key, payload, log_ns, pub_ns)
+                self.sink.write(key, payload, t_ns, t_ns)
             return
-        self.sink.write(key, payload, log_ns, pub_ns)
+        self.sink.write(key, payload, t_ns, t_ns)
 
     def drain(self) -> int:
         """Write every sample waiting in the channel, in timestamp order; how many."""
@@ -237,7 +238,7 @@ class Recorder:
             batch.append((_ns(sample, now), str(sample.key_expr), sample.payload.to_bytes()))
         batch.sort(key=lambda m: m[0])
         for t, key, payload in batch:
-            self._write(key, payload, t, t)
+            self._write(key, payload, t)
         if batch:
             self.counters["messages"] += len(batch)
             self.counters["drain_max"] = max(self.counters["drain_max"], len(batch))
