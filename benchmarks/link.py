@@ -39,6 +39,8 @@ from benchmarks.common import machine, print_table, side_by_side
 TASK = "lift"
 NO_QOS = ", no CPU latency request"
 RX2 = ", zenoh's default 2 receive workers"
+CALLBACK = ", callback inboxes"
+RX2_RUNTIME = "(rx: (worker_threads: 2))"
 
 
 def bare_loop(steps: int, cpu_latency_us: int | None = 0) -> float:
@@ -152,12 +154,12 @@ def link_loop(
     pin: tuple[int, int] | None = None,
     link: str = "client",
     cpu_latency_us: int | None = 0,
-    zenoh_runtime: str | None = None,
+    env: dict[str, str] | None = None,
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
     (robot CPU, actor CPU), so neither migrates between cores. ``link``: the job's zenoh
     sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request (None: none).
-    ``zenoh_runtime``: a ``ZENOH_RUNTIME`` for the processes instead of hilserve's."""
+    ``env``: environment variables for the processes (e.g. ``ZENOH_RUNTIME``)."""
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
     from robot_io.link import Keys, LivenessMonitor, free_port, open_router
@@ -184,7 +186,7 @@ def link_loop(
     cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
     procs = []
     logdir = workdir / job / "logs"
-    env = {**os.environ, **({"ZENOH_RUNTIME": zenoh_runtime} if zenoh_runtime else {})}
+    env = {**os.environ, **(env or {})}
     started = (["recorder/0"] if record else []) + ["robot/0"]
     try:
         for name in started:
@@ -226,7 +228,7 @@ def link_loop(
 def step_split(report: dict) -> dict[str, float]:
     """Where one step of a link round went (ms), from the processes' own counters: the env
     step in the robot; the command's and the observation's one-way transit (sent -> decoded
-    by the receiving loop, zenoh and queue hand-offs included); the robot's remaining work
+    by the receiving loop, zenoh and inbox hand-offs included); the robot's remaining work
     (validation, building and encoding the observation); the actor's own work outside its
     wait for the robot (policy, safety layer, transitions, teleop poll)."""
     c, rc = report["counters"], report.get("robot_counters", {})
@@ -473,16 +475,19 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
-        # name, recorder, pinning, sessions, CPU latency request (None: none), ZENOH_RUNTIME
-        # (None: hilserve's). Each link row is compared with the bare loop that held the same
-        # request ("bare" or NO_QOS).
+        from robot_io.link import HOT_INBOX
+
+        # name, recorder, pinning, sessions, CPU latency request (None: none), environment
+        # of the job's processes (None: hilserve's defaults). Each link row is compared with
+        # the bare loop that held the same request ("bare" or NO_QOS).
         qos = args.cpu_latency_us
         variants = [
             ("link", False, None, "client", qos, None),
             ("link+record", True, None, "client", qos, None),
             ("link, peer", False, None, "peer", qos, None),
             ("link+record, peer", True, None, "peer", qos, None),
-            ("link+record, peer" + RX2, True, None, "peer", qos, "(rx: (worker_threads: 2))"),
+            ("link+record, peer" + RX2, True, None, "peer", qos, {"ZENOH_RUNTIME": RX2_RUNTIME}),
+            ("link+record, peer" + CALLBACK, True, None, "peer", qos, {HOT_INBOX: "callback"}),
         ]
         if qos is not None:
             variants += [("link+record, peer" + NO_QOS, True, None, "peer", None, None)]
@@ -497,8 +502,8 @@ def main() -> None:
         for _ in range(args.rounds):
             for name, us in bares.items():
                 rows[name].append(bare_loop(args.steps, us))
-            for name, rec, pin, link, us, runtime in variants:
-                rep = link_loop(args.steps, rec, args.out, pin, link, us, runtime)
+            for name, rec, pin, link, us, env in variants:
+                rep = link_loop(args.steps, rec, args.out, pin, link, us, env)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)

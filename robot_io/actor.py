@@ -26,7 +26,14 @@ import zenoh
 from torch import nn
 
 from learners.inference import fast_policy
-from robot_io.link import Inbox, Keys, Presence, decode_counted, process_usage
+from robot_io.link import (
+    Inbox,
+    Keys,
+    Presence,
+    decode_counted,
+    hot_inbox,
+    process_usage,
+)
 from robot_io.messages import (
     ActionCommand,
     Metrics,
@@ -84,10 +91,20 @@ class ActorConfig:
 class RobotClient:
     """The actor's view of one robot: ``reset`` (a query) and ``step`` (command -> obs)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, index: int, counters: Counter):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        index: int,
+        counters: Counter,
+        realtime: bool = False,
+    ):
         self.session, self.keys, self.index = session, keys, index
         self.counters = counters
-        self.obs_in = Inbox(session, keys.obs(index), Observation, counters)
+        # lockstep: each step waits on its observation, so the wait blocks on a channel (one
+        # wake-up per observation); realtime polls its teleop refresh every REFRESH_S
+        inbox = Inbox if realtime else hot_inbox
+        self.obs_in = inbox(session, keys.obs(index), Observation, counters)
         self.cmd_pub = session.declare_publisher(
             keys.cmd(index), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -237,7 +254,9 @@ class Actor:
         self.cfg, self.index, self.realtime = cfg, index, realtime
         self.spec: TaskSpec = get_task(cfg.task)
         self.counters: Counter = Counter()
-        self.robot = RobotClient(session, keys, index if robot is None else robot, self.counters)
+        self.robot = RobotClient(
+            session, keys, index if robot is None else robot, self.counters, realtime
+        )
         self.safety = SafetyLayer(self.spec, cfg.safety, self.counters)
         self.teleop = TeleopArbiter(
             session, keys, self.robot.index, self.spec.action_dim, self.counters,

@@ -190,16 +190,174 @@ class Inbox[M: Message]:
         except queue.Empty:
             return None
 
+    def wake(self) -> None:
+        """End the reader's current (or next) :meth:`get` with None, now."""
+        self.q.put(None)
+
     def drain(self) -> list[M]:
         out = []
         while True:
             try:
-                out.append(self.q.get_nowait())
+                if (msg := self.q.get_nowait()) is not None:
+                    out.append(msg)
             except queue.Empty:
                 return out
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+WAKE = b"hilserve/wake"
+"""The attachment of the session-local samples that wake a :class:`ChannelInbox`'s reader."""
+
+
+class ChannelInbox[M: Message]:
+    """A subscriber for a hot key: zenoh's receive worker pushes each sample into a channel
+    (no Python callback, no GIL, no hand-off through a queue), and the reader's own thread,
+    blocked in the channel's ``recv`` without the GIL, wakes once and decodes it.
+
+    zenoh-python's ``recv`` takes no timeout, so a waker thread ends a blocked ``recv`` when
+    the reader's deadline passes, or at once on :meth:`wake` (safe from a zenoh callback: it
+    only sets an event): it puts a sample with the :data:`WAKE` attachment on the key, for
+    this session only (``Locality.SESSION_LOCAL``: it never crosses the link and is never
+    recorded). The waker sleeps until the reader's deadline (at most ``tick_s``); a reader
+    whose deadline is earlier than the one the waker sleeps towards kicks it awake, so short
+    timeouts cost a wake-up each and suit this class less than :class:`Inbox`.
+
+    Malformed payloads are dropped and counted as in :class:`Inbox`; a wake sample that
+    comes from elsewhere only wakes the reader."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        cls: type[M],
+        counters: Counter | None = None,
+        capacity: int = 4096,
+        tick_s: float = 0.05,
+    ):
+        self.cls, self.key, self.tick_s = cls, key, tick_s
+        self.counters = counters if counters is not None else Counter()
+        self.counters["wakes"] += 0  # the waker thread adds no key to a dict being copied
+        self._session = session
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._blocked = False  # the reader is in recv(), its deadline in _deadline
+        self._deadline: float | None = None
+        self._planned = 0.0  # when the waker means to look again
+        self._poked = False
+        self._in_get = False
+        self._waits = 0  # how many times the reader blocked
+        self._closing = False
+        self._kick = threading.Event()
+        self._waker = threading.Thread(target=self._wake_loop, name=f"waker:{key}", daemon=True)
+        self._waker.start()
+
+    def wake(self) -> None:
+        """End the reader's current (or next) :meth:`get` with None, now."""
+        self._poked = True
+        self._kick.set()
+
+    def _wake_loop(self) -> None:
+        woken = -1  # the blocked recv() last woken, by its number
+        while not self._closing:
+            now = time.monotonic()
+            pending = self._blocked and self._waits != woken
+            deadline = self._deadline if pending else None
+            wait = self.tick_s if deadline is None else min(self.tick_s, max(deadline - now, 0))
+            if self._poked and not pending:  # the reader is about to block, or to see it
+                wait = 0.001
+            self._planned = now + wait
+            if self._kick.wait(wait):
+                self._kick.clear()
+            if self._closing:
+                return
+            if not self._blocked or self._waits == woken:
+                continue
+            if self._poked or (self._deadline is not None and time.monotonic() >= self._deadline):
+                woken = self._waits
+                self._put_wake()
+
+    def _put_wake(self) -> None:
+        self._session.put(
+            self.key, b"", attachment=WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL
+        )
+        self.counters["wakes"] += 1
+
+    def _decode(self, sample: zenoh.Sample) -> M | None:
+        att = sample.attachment
+        if att is not None and att.to_bytes() == WAKE:
+            return None
+        msg, _ = decode_counted(self.cls, sample.payload.to_bytes(), self.counters)
+        return msg
+
+    def get(self, timeout: float | None = None) -> M | None:
+        """The next message, or None once ``timeout`` seconds passed or :meth:`wake` was
+        called."""
+        self._in_get = True
+        try:
+            return self._get(None if timeout is None else time.monotonic() + timeout)
+        finally:
+            self._in_get = False
+
+    def _get(self, deadline: float | None) -> M | None:
+        while True:
+            if self._closing:
+                return None
+            if self._poked:
+                self._poked = False
+                return None
+            sample = self._sub.try_recv()
+            if sample is None:
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None
+                self._deadline = deadline
+                if deadline is not None and deadline < self._planned:
+                    self._kick.set()
+                self._waits += 1
+                self._blocked = True
+                try:
+                    sample = self._sub.recv()
+                finally:
+                    self._blocked = False
+            if (msg := self._decode(sample)) is not None:
+                return msg
+
+    def drain(self) -> list[M]:
+        out = []
+        while (sample := self._sub.try_recv()) is not None:
+            if (msg := self._decode(sample)) is not None:
+                out.append(msg)
+        return out
+
+    def close(self) -> None:
+        """Also from another thread than the reader's: a reader still in :meth:`get` is
+        woken (it returns None) before the subscriber goes. A second call does nothing."""
+        if self._closing:
+            return
+        self._closing = True
+        self._kick.set()
+        self._waker.join()
+        deadline = time.monotonic() + 5.0
+        while self._in_get and time.monotonic() < deadline:
+            self._put_wake()
+            time.sleep(0.005)
+        self._sub.undeclare()
+
+
+HOT_INBOX = "HILSERVE_HOT_INBOX"
+"""An environment variable: ``callback`` gives the hot keys (lockstep commands and
+observations) a callback :class:`Inbox` instead of a :class:`ChannelInbox`. For A/B runs
+(`benchmarks.link`'s "callback inboxes" row), and as a way back should a channel misbehave."""
+
+
+def hot_inbox[M: Message](
+    session: zenoh.Session, key: str, cls: type[M], counters: Counter | None = None
+) -> ChannelInbox[M] | Inbox[M]:
+    """The inbox for a key that each lockstep step waits on (see :data:`HOT_INBOX`)."""
+    kind = os.environ.get(HOT_INBOX, "channel")
+    if kind not in ("channel", "callback"):
+        raise ValueError(f"{HOT_INBOX} must be channel or callback, not {kind!r}")
+    return (ChannelInbox if kind == "channel" else Inbox)(session, key, cls, counters)
 
 
 def process_usage() -> dict[str, int]:
@@ -251,7 +409,8 @@ class Presence:
             pid=os.getpid(),
             state=self.state,
             period_s=self.period_s,
-            counters={**{k: int(v) for k, v in self.counters.items()}, **process_usage()},
+            # dict() copies in one C call: other threads' counts cannot change it mid-copy
+            counters={**{k: int(v) for k, v in dict(self.counters).items()}, **process_usage()},
         )
         self._pub.put(encode(hb))
 

@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from robot_io.link import Keys, Presence, decode_counted
+from robot_io.link import ChannelInbox, Inbox, Keys, Presence, decode_counted, hot_inbox
 from robot_io.messages import (
     ActionCommand,
     CameraImage,
@@ -78,19 +78,30 @@ class RobotServer:
         self._pub = session.declare_publisher(
             keys.obs(index), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        # callbacks only enqueue; decoding, stepping and replying happen in run()
-        self._sub = session.declare_subscriber(
-            keys.cmd(index), lambda s: self.events.put(("cmd", s.payload.to_bytes()))
-        )
-        self._qbl = session.declare_queryable(
-            keys.reset(index), lambda q: self.events.put(("reset", q))
-        )
+        # callbacks only enqueue; decoding, stepping and replying happen in run(). In
+        # lockstep, each step waits on the actor's next command: run() blocks on a channel
+        # (hot_inbox: one wake-up per command); realtime's substeps need ms timeouts, so its
+        # commands come through the callback and the queue.
+        self.cmd_in: ChannelInbox[ActionCommand] | Inbox[ActionCommand] | None = None
+        self._sub = None
+        if pacing == "lockstep":
+            self.cmd_in = hot_inbox(session, keys.cmd(index), ActionCommand, self.counters)
+        else:
+            self._sub = session.declare_subscriber(
+                keys.cmd(index), lambda s: self.events.put(("cmd", s.payload.to_bytes()))
+            )
+        self._qbl = session.declare_queryable(keys.reset(index), self._on_reset)
         self.presence = Presence(session, keys, "robot", index, counters=self.counters)
         self.camera_hz, self.camera = camera_hz, camera
         self._last_frame = 0.0
         self._cam_pub = session.declare_publisher(keys.camera(index)) if camera_hz > 0 else None
 
     # -- message handling ---------------------------------------------------------------
+    def _on_reset(self, query: zenoh.Query) -> None:
+        self.events.put(("reset", query))
+        if self.cmd_in is not None:
+            self.cmd_in.wake()
+
     def _publish(self, msg: Observation) -> bytes:
         self._seq += 1
         msg.seq = self._seq
@@ -120,8 +131,8 @@ class RobotServer:
         query.reply(query.key_expr, payload)
         query.drop()
 
-    def _command(self, raw: bytes) -> ActionCommand | None:
-        cmd, _ = decode_counted(ActionCommand, raw, self.counters)
+    def _command(self, cmd: ActionCommand | None) -> ActionCommand | None:
+        """Take ``cmd`` as the held command, or count why not (None: a dropped payload)."""
         if cmd is None:
             return None
         # sent (actor clock) -> decoded here: the link's one-way cost, for the benchmarks
@@ -198,7 +209,7 @@ class RobotServer:
         if kind == "reset":
             self._reset(item)
             return False
-        return self._command(item) is not None
+        return self._command(decode_counted(ActionCommand, item, self.counters)[0]) is not None
 
     # -- loops --------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -206,11 +217,12 @@ class RobotServer:
         if self.pacing == "lockstep":
             while not stop.is_set():
                 self.presence.beat()
-                try:
-                    kind, item = self.events.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                if self._handle(kind, item):
+                while True:  # resets (the queryable's callback also wakes cmd_in)
+                    try:
+                        self._handle(*self.events.get_nowait())
+                    except queue.Empty:
+                        break
+                if self._command(self.cmd_in.get(timeout=0.1)) is not None:
                     self._mark_applied()
                     self._step()
         else:
@@ -267,7 +279,7 @@ class RobotServer:
             if kind == "reset":
                 deferred.append(item)
             else:
-                self._command(item)
+                self._command(decode_counted(ActionCommand, item, self.counters)[0])
         if self.held_seq == seq:
             return None
         self._mark_applied()
@@ -279,7 +291,10 @@ class RobotServer:
 
     def close(self) -> None:
         self.presence.close()
-        self._sub.undeclare()
+        if self.cmd_in is not None:
+            self.cmd_in.close()
+        if self._sub is not None:
+            self._sub.undeclare()
         self._qbl.undeclare()
         self._pub.undeclare()
         if self._cam_pub is not None:

@@ -128,6 +128,76 @@ def test_processes_run_one_zenoh_receive_worker_unless_told_otherwise(router, pr
     assert int(out.stdout.split()[-1]) == expected  # zenoh's own default is 2
 
 
+def test_channel_inbox_times_out_wakes_on_demand_and_keeps_its_wakes_local(router):
+    """The hot keys' inbox: messages in order, a bad payload dropped and counted, a timeout
+    that ends a blocked ``recv``, a :meth:`wake` from another thread that ends a long one,
+    and wake samples that no other session ever sees."""
+    from robot_io.link import ChannelInbox
+    from robot_io.messages import Heartbeat, encode
+
+    endpoint, _ = router
+    reader, writer = open_session(endpoint, peer=True), open_session(endpoint, peer=True)
+    inbox = ChannelInbox(reader, "hil/t/x", Heartbeat)
+    seen = []
+    spy = writer.declare_subscriber("hil/t/x", lambda s: seen.append(s.payload.to_bytes()))
+    try:
+        time.sleep(1.0)  # the peers' routes
+        t = time.monotonic()
+        assert inbox.get(timeout=0.3) is None
+        assert 0.3 <= time.monotonic() - t < 5.0
+        for seq in (1, 2):
+            hb = Heartbeat(seq=seq, role="x", index=0, pid=1, state="s", period_s=1.0)
+            writer.put("hil/t/x", encode(hb))
+            writer.put("hil/t/x", b"garbage")
+        assert [inbox.get(timeout=10).seq for _ in range(2)] == [1, 2]
+        assert inbox.counters["dropped.heartbeat"] == 1  # the one between them
+        time.sleep(0.5)
+        assert inbox.drain() == [] and inbox.counters["dropped.heartbeat"] == 2
+        threading.Timer(0.2, inbox.wake).start()
+        t = time.monotonic()
+        assert inbox.get(timeout=60) is None
+        assert time.monotonic() - t < 30  # woken, not timed out
+        assert inbox.counters["wakes"] >= 2
+        time.sleep(0.5)
+        assert b"" not in seen and len(seen) == 4  # the writer's own puts only
+        # closed from another thread while its reader waits: the reader gets None
+        got = []
+        reader_th = threading.Thread(target=lambda: got.append(inbox.get(timeout=60)))
+        reader_th.start()
+        time.sleep(0.3)
+        inbox.close()
+        reader_th.join(10)
+        assert got == [None]
+    finally:
+        spy.undeclare()
+        inbox.close()
+        reader.close()
+        writer.close()
+
+
+@pytest.mark.parametrize("kind", [None, "callback", "polling"])
+def test_the_hot_keys_inbox_is_a_channel_unless_told_otherwise(router, monkeypatch, kind):
+    from robot_io.link import HOT_INBOX, ChannelInbox, Inbox, hot_inbox
+    from robot_io.messages import Observation
+
+    endpoint, _ = router
+    if kind is not None:
+        monkeypatch.setenv(HOT_INBOX, kind)
+    session = open_session(endpoint)
+    try:
+        if kind == "polling":
+            with pytest.raises(ValueError, match=HOT_INBOX):
+                hot_inbox(session, "hil/t/robot/0/obs", Observation)
+            return
+        inbox = hot_inbox(session, "hil/t/robot/0/obs", Observation)
+        assert type(inbox) is (Inbox if kind == "callback" else ChannelInbox)
+        inbox.wake()
+        assert inbox.get(timeout=30) is None and inbox.drain() == []
+        inbox.close()
+    finally:
+        session.close()
+
+
 def test_malformed_reset_query_gets_an_error_reply(router, robot_server):
     endpoint, _ = router
     server = robot_server("lockstep")
