@@ -15,8 +15,12 @@ $(UV):
 	python3 -m venv .tools
 	.tools/bin/pip install --quiet --disable-pip-version-check uv
 
-$(VENV)/.synced: pyproject.toml uv.lock | $(UV)
-	$(UV) sync --frozen
+# --compile-bytecode: every hilserve process (a job starts five) imports torch, robosuite
+# and lerobot. Without .pyc files, and with PYTHONDONTWRITEBYTECODE set as on these
+# machines, each import compiled them again: 4.1-4.2 s against 1.9 s to import the
+# actor's modules (2026-12-16). The compile costs about 25 s once, at install.
+$(VENV)/.synced: pyproject.toml uv.lock Makefile | $(UV)
+	$(UV) sync --frozen --compile-bytecode
 	touch $@
 
 setup: $(VENV)/.synced
