@@ -220,9 +220,9 @@ class ChannelInbox[M: Message]:
     the reader's deadline passes, or at once on :meth:`wake` (safe from a zenoh callback: it
     only sets an event): it puts a sample with the :data:`WAKE` attachment on the key, for
     this session only (``Locality.SESSION_LOCAL``: it never crosses the link and is never
-    recorded). The waker sleeps until the reader's deadline (at most ``tick_s``); a reader
-    whose deadline is earlier than the one the waker sleeps towards kicks it awake, so short
-    timeouts cost a wake-up each and suit this class less than :class:`Inbox`.
+    recorded). The waker sleeps until the reader's deadline, at most ``tick_s`` at a time; a
+    reader whose deadline is nearer than that kicks it awake, so short timeouts cost a
+    wake-up each and suit this class less than :class:`Inbox`.
 
     Malformed payloads are dropped and counted as in :class:`Inbox`; a wake sample that
     comes from elsewhere only wakes the reader."""
@@ -243,7 +243,6 @@ class ChannelInbox[M: Message]:
         self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         self._blocked = False  # the reader is in recv(), its deadline in _deadline
         self._deadline: float | None = None
-        self._planned = 0.0  # when the waker means to look again
         self._poked = False
         self._in_get = False
         self._waits = 0  # how many times the reader blocked
@@ -260,13 +259,11 @@ class ChannelInbox[M: Message]:
     def _wake_loop(self) -> None:
         woken = -1  # the blocked recv() last woken, by its number
         while not self._closing:
-            now = time.monotonic()
             pending = self._blocked and self._waits != woken
             deadline = self._deadline if pending else None
-            wait = self.tick_s if deadline is None else min(self.tick_s, max(deadline - now, 0))
-            if self._poked and not pending:  # the reader is about to block, or to see it
-                wait = 0.001
-            self._planned = now + wait
+            wait = self.tick_s
+            if deadline is not None:
+                wait = min(wait, max(deadline - time.monotonic(), 0))
             if self._kick.wait(wait):
                 self._kick.clear()
             if self._closing:
@@ -311,11 +308,13 @@ class ChannelInbox[M: Message]:
                 if deadline is not None and time.monotonic() >= deadline:
                     return None
                 self._deadline = deadline
-                if deadline is not None and deadline < self._planned:
-                    self._kick.set()
                 self._waits += 1
-                self._blocked = True
+                self._blocked = True  # before the checks below: the waker reads it
                 try:
+                    if self._poked:  # a wake() since the check above, maybe unseen
+                        continue  # by the waker: the loop's top returns None
+                    if deadline is not None and deadline - time.monotonic() < self.tick_s:
+                        self._kick.set()  # the waker may sleep a whole tick_s
                     sample = self._sub.recv()
                 finally:
                     self._blocked = False
