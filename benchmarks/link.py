@@ -15,6 +15,9 @@
 
 The bare loop and the link rounds hold the same CPU latency request (``--cpu-latency-us``,
 default 0 as in a job); with a request, one more link row and its bare row run without.
+The link rounds place their threads as a job does (``cpu_placement: isolate``: the robot's
+loop alone on the last CPU, see :mod:`robot_io.cpus`), and the bare loop runs on that CPU
+too; one row with ``cpu_placement: none`` faces a bare loop the scheduler places.
 
     .venv/bin/python -m benchmarks.link [--steps 1500] [--rounds 3] [--cpu-latency-us 0|none]
 """
@@ -40,16 +43,20 @@ TASK = "lift"
 NO_QOS = ", no CPU latency request"
 RX2 = ", zenoh's default 2 receive workers"
 CALLBACK = ", callback inboxes"
+UNPLACED = ", cpu_placement none"
+UNPINNED = ", not pinned"
 RX2_RUNTIME = "(rx: (worker_threads: 2))"
 
 
-def bare_loop(steps: int, cpu_latency_us: int | None = 0) -> float:
+def bare_loop(steps: int, cpu_latency_us: int | None = 0, cpu: int | None = None) -> float:
     """Steps/s of env.step(safety(policy(obs))) in one process, resets included; the policy
     runs as in the actor process (numpy, :func:`learners.inference.fast_policy`), and the
-    process holds the CPU latency request a job's robot and actor would hold."""
+    process holds the CPU latency request a job's robot and actor would hold. ``cpu``: the
+    loop runs on this CPU only, as a placed robot's control loop does."""
+    from robot_io import cpus
     from robot_io.latency import CpuLatencyRequest
 
-    with CpuLatencyRequest(cpu_latency_us):
+    with CpuLatencyRequest(cpu_latency_us), cpus.restricted(None if cpu is None else {cpu}):
         return _bare_loop(steps)
 
 
@@ -140,67 +147,66 @@ class Publisher:
         self.pub.undeclare()
 
 
-def _on_cpu(cpu: int | None):
-    """A ``preexec_fn`` that pins the child to one CPU (None: no pinning)."""
-    if cpu is None or not hasattr(os, "sched_setaffinity") or os.cpu_count() < 2:
-        return None
-    return lambda: os.sched_setaffinity(0, {cpu})
-
-
 def link_loop(
     steps: int,
     record: bool,
     workdir: Path,
-    pin: tuple[int, int] | None = None,
-    link: str = "client",
+    link: str = "peer",
     cpu_latency_us: int | None = 0,
     env: dict[str, str] | None = None,
+    cpu_placement: str = "isolate",
 ) -> dict:
-    """Robot and actor as `hilserve` processes; returns the actor's own report. ``pin``:
-    (robot CPU, actor CPU), so neither migrates between cores. ``link``: the job's zenoh
-    sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request (None: none).
-    ``env``: environment variables for the processes (e.g. ``ZENOH_RUNTIME``)."""
+    """Robot and actor as `hilserve` processes; returns the actor's own report. ``link``:
+    the job's zenoh sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request
+    (None: none). ``env``: environment variables for the processes (e.g.
+    ``ZENOH_RUNTIME``). ``cpu_placement``: the job's (:mod:`robot_io.cpus`); placed, this
+    process (router and learner stand-in) keeps to the shared cores as a runner does."""
     from learners.trainer import TrainConfig
+    from robot_io import cpus
     from robot_io.actor import ActorConfig
-    from robot_io.link import Keys, LivenessMonitor, free_port, open_router
-    from robot_io.tasks import get_task
-    from service.runner import JobSpec, role_commands
+    from robot_io.link import free_port
+    from service.runner import JobSpec, placement, role_commands
 
     job = f"bench{int(time.time() * 1000) % 10**8}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router(endpoint)
-    keys = Keys(job)
-    monitor = LivenessMonitor(router, keys)
-    spec = get_task(TASK)
-    pub = Publisher(router, keys, spec)
     actor_cfg = ActorConfig(
         task=TASK, steps=steps, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
         eval_every=0, final_sync_timeout_s=5,
     )  # fmt: skip
     js = JobSpec(
         job=job, train=TrainConfig(task=TASK), actor=actor_cfg, link=link,
-        cpu_latency_us=cpu_latency_us,
+        cpu_latency_us=cpu_latency_us, cpu_placement=cpu_placement,
     )  # fmt: skip
     spec_path = workdir / f"{job}.json"
     js.save(spec_path)
-    cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
+    place = placement(js, endpoint)
+    cmds = role_commands(spec_path, js, endpoint, workdir / job, place)  # the job's own argv
+    with cpus.restricted(None if place is None else set(place.shared)):
+        report = _run_link(job, endpoint, cmds, record, workdir / job / "logs", env)
+    report["cpu_placement"] = place and {"control": place.control, "shared": place.shared}
+    return report
+
+
+def _run_link(job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env) -> dict:
+    from robot_io.link import Keys, LivenessMonitor, open_router
+    from robot_io.tasks import get_task
+
+    router = open_router(endpoint)
+    keys = Keys(job)
+    monitor = LivenessMonitor(router, keys)
+    pub = Publisher(router, keys, get_task(TASK))
     procs = []
-    logdir = workdir / job / "logs"
     env = {**os.environ, **(env or {})}
     started = (["recorder/0"] if record else []) + ["robot/0"]
     try:
         for name in started:
-            cpu = pin[0] if pin and name == "robot/0" else None
             quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
-            procs.append(subprocess.Popen(cmds[name], **quiet, preexec_fn=_on_cpu(cpu)))
+            procs.append(subprocess.Popen(cmds[name], **quiet))
             while monitor.state(name) != "alive":
                 time.sleep(0.05)
         time.sleep(0.6)  # a heartbeat with each idle process's usage before the actor starts
         before = {n: monitor.heartbeat(n).counters for n in started}
-        out = subprocess.run(
-            cmds["actor/0"], capture_output=True, text=True, check=True, env=env,
-            preexec_fn=_on_cpu(pin[1] if pin else None),
-        )  # fmt: skip
+        out = subprocess.run(cmds["actor/0"], capture_output=True, text=True, check=True, env=env)
         report = json.loads(out.stdout[out.stdout.index("{") :])
         time.sleep(0.6)  # one more heartbeat of each, with its counters and usage
         after = {n: monitor.heartbeat(n).counters for n in started}
@@ -433,16 +439,18 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
     ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference idle")
     ap.add_argument(
+        "--only",
+        nargs="*",
+        default=None,
+        help='link rows to run (e.g. "link, peer" "link+record, peer"), with their bare rows: '
+        "fewer rows per round keep each link round nearer its bare one",
+    )
+    ap.add_argument(
         "--cpu-latency-us",
         type=lambda v: None if v == "none" else int(v),
         default=0,
         help="the CPU latency request of the bare loop and the jobs (none: no request); with "
         "a request, a peer link+record row and a bare row without one are added",
-    )
-    ap.add_argument(
-        "--pin",
-        action="store_true",
-        help="also link rounds with robot and actor pinned: to CPUs 0 and 1, and both to CPU 0",
     )
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -475,52 +483,78 @@ def main() -> None:
         )
         results["capacity"] = cap
     if "overhead" not in args.skip:
+        from robot_io import cpus
         from robot_io.link import HOT_INBOX
 
-        # name, recorder, pinning, sessions, CPU latency request (None: none), environment
-        # of the job's processes (None: hilserve's defaults). Each link row is compared with
-        # the bare loop that held the same request ("bare" or NO_QOS).
         qos = args.cpu_latency_us
-        variants = [
-            ("link", False, None, "client", qos, None),
-            ("link+record", True, None, "client", qos, None),
-            ("link, peer", False, None, "peer", qos, None),
-            ("link+record, peer", True, None, "peer", qos, None),
-            ("link+record, peer" + RX2, True, None, "peer", qos, {"ZENOH_RUNTIME": RX2_RUNTIME}),
-            ("link+record, peer" + CALLBACK, True, None, "peer", qos, {HOT_INBOX: "callback"}),
-        ]
+        place = cpus.plan(1, shared_min=cpus.SHARED_MIN["isolate"])
+        core = place.control[0] if place else None  # where a placed robot's loop runs
+        # bare rows: name -> (CPU latency request, CPU of the loop; None: the scheduler's)
+        bares = {"bare": (qos, core), "bare" + UNPINNED: (qos, None)}
         if qos is not None:
-            variants += [("link+record, peer" + NO_QOS, True, None, "peer", None, None)]
-        if args.pin:
+            bares["bare" + NO_QOS] = (None, core)
+        # name, recorder, sessions, CPU latency request (None: none), environment of the
+        # job's processes (None: hilserve's defaults), the job's cpu_placement, and the bare
+        # row it is compared with (the same request, the loop placed alike)
+        variants = [
+            ("link", False, "client", qos, None, "isolate", "bare"),
+            ("link+record", True, "client", qos, None, "isolate", "bare"),
+            ("link, peer", False, "peer", qos, None, "isolate", "bare"),
+            ("link+record, peer", True, "peer", qos, None, "isolate", "bare"),
+            ("link+record, peer" + UNPLACED, True, "peer", qos, None, "none", "bare" + UNPINNED),
+            ("link+record, peer" + RX2, True, "peer", qos, {"ZENOH_RUNTIME": RX2_RUNTIME},
+             "isolate", "bare"),
+            ("link+record, peer" + CALLBACK, True, "peer", qos, {HOT_INBOX: "callback"},
+             "isolate", "bare"),
+        ]  # fmt: skip
+        if qos is not None:
             variants += [
-                ("link, pinned 0/1", False, (0, 1), "client", qos, None),
-                ("link, pinned 0/0", False, (0, 0), "client", qos, None),
+                ("link+record, peer" + NO_QOS, True, "peer", None, None, "isolate", "bare" + NO_QOS)
             ]
-        bares = {"bare": qos, **({"bare" + NO_QOS: None} if qos is not None else {})}
+        if args.only is not None:
+            unknown = set(args.only) - {v[0] for v in variants}
+            if unknown:
+                ap.error(
+                    f"--only: no such rows {sorted(unknown)}; rows: {[v[0] for v in variants]}"
+                )
+            variants = [v for v in variants if v[0] in args.only]
+            bares = {b: bares[b] for b in {v[6] for v in variants}}
+        base_of = {v[0]: v[6] for v in variants} | {b: b for b in bares}
         rows = {**{b: [] for b in bares}, **{v[0]: [] for v in variants}}
         reports = {v[0]: [] for v in variants}
         for _ in range(args.rounds):
-            for name, us in bares.items():
-                rows[name].append(bare_loop(args.steps, us))
-            for name, rec, pin, link, us, env in variants:
-                rep = link_loop(args.steps, rec, args.out, pin, link, us, env)
+            for name, (us, cpu) in bares.items():
+                rows[name].append(bare_loop(args.steps, us, cpu))
+            for name, rec, link, us, env, placement, _base in variants:
+                rep = link_loop(args.steps, rec, args.out, link, us, env, placement)
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)
         ov = {}
         for name, rates in rows.items():
-            base = rows["bare" + NO_QOS] if name.endswith(NO_QOS) else rows["bare"]
+            base = rows[base_of[name]]
             ratios = [r / b for r, b in zip(rates, base, strict=True)]
             ov[name] = {
                 "per_s": statistics.median(rates),
                 "min_per_s": min(rates),
                 "max_per_s": max(rates),
                 "ratio": statistics.median(ratios),
+                "best_ratio": max(rates) / max(base),
+                "against": base_of[name],
             }
         print_table(
-            f"Actor loop, lift, env steps/s (CPU latency request: {qos} us; x bare: against "
-            "the bare loop with the same request)", ov, "steps", "bare",
+            f"Actor loop, lift, env steps/s (CPU latency request: {qos} us; robot's loop on "
+            f"CPU {core}; x bare: against the bare loop with the same request, on the "
+            "robot's CPU unless unplaced)", ov, "steps", "bare",
         )  # fmt: skip
+        print(
+            "Fastest round / fastest bare round (this VM's noise only ever slows a round):\n"
+            + "\n".join(
+                f"  {name}: {r['best_ratio']:.2f}x ({r['against']})"
+                for name, r in ov.items()
+                if name in reports
+            )
+        )
         for name, reps in reports.items():
             split = step_split(max(reps, key=lambda r: r["steps_per_s"]))
             print(
@@ -541,20 +575,24 @@ def main() -> None:
             print(f"  {name}: " + ", ".join(cells))
         rec_cost = {}
         for link in ("", ", peer"):
+            if "link+record" + link not in reports or "link" + link not in reports:
+                continue
             rec_cost[link or ", client"] = [
                 1 - a["steps_per_s"] / b["steps_per_s"]
                 for a, b in zip(reports["link+record" + link], reports["link" + link], strict=True)
             ]
         lat = [r["swap_latency_ms"] for rs in reports.values() for r in rs if r["swap_latency_ms"]]
-        mb = [r["mcap_mb_per_s"] for r in reports["link+record, peer"]]
-        print(f"\nRecorder: {statistics.median(mb):.2f} MB/s written")
+        mb = [r["mcap_mb_per_s"] for rs in reports.values() for r in rs if "mcap_mb_per_s" in r]
+        if mb:
+            print(f"\nRecorder: {statistics.median(mb):.2f} MB/s written")
         for link, cost in rec_cost.items():
             print(
                 f"  throughput cost{link}: {statistics.median(cost):+.1%} (rounds: {[f'{c:+.1%}' for c in cost]})"
             )
-        print(
-            f"Weights swap latency (publish -> in use): p50 {statistics.median([x['p50'] for x in lat]):.1f} ms, p99 {max(x['p99'] for x in lat):.1f} ms (worst round), {sum(x['n'] for x in lat)} swaps"
-        )
+        if lat:
+            print(
+                f"Weights swap latency (publish -> in use): p50 {statistics.median([x['p50'] for x in lat]):.1f} ms, p99 {max(x['p99'] for x in lat):.1f} ms (worst round), {sum(x['n'] for x in lat)} swaps"
+            )
         results["overhead"] = {"table": ov, "reports": reports, "recorder_cost": rec_cost}
     (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
 

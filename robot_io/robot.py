@@ -323,7 +323,11 @@ def main(
     camera_hz: float = 0.0,
     peer: bool = False,
     cpu_latency_us: int | None = 0,
+    control_cpu: int | None = None,
 ) -> None:
+    """``control_cpu``: the loop thread runs alone on this CPU once everything else (zenoh's
+    threads, the inbox's waker) has started on the process's other CPUs
+    (:mod:`robot_io.cpus`)."""
     import os
 
     from robot_io.latency import CpuLatencyRequest
@@ -338,6 +342,12 @@ def main(
     session = open_session(connect, peer=peer)
     server = RobotServer(session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz)
     server.counters["cpu_latency_request"] = int(latency.active)
+    if control_cpu is not None:
+        from robot_io.cpus import pin_thread
+
+        pin_thread(control_cpu)  # after the threads above started: they stay elsewhere
+        print(f"robot/{index}: control loop on CPU {control_cpu}", file=sys.stderr, flush=True)
+    server.counters["control_cpu"] = -1 if control_cpu is None else control_cpu
     try:
         server.run(stop)
     finally:

@@ -45,6 +45,24 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+CPUS_HELP = (
+    "Run this process's threads on these CPUs only (e.g. 0 or 0-2); `hilserve run` passes "
+    "the cores it did not give to a robot's control loop."
+)
+
+
+def _place(cpus: str | None) -> None:
+    """Restrict this process to ``--cpus`` before it opens zenoh (whose threads inherit)."""
+    if cpus is None:
+        return
+    from robot_io import cpus as cpu_placement
+
+    try:
+        cpu_placement.restrict_process(cpu_placement.parse(cpus))
+    except (ValueError, OSError) as e:
+        _fail(f"--cpus {cpus}: {e}")
+
+
 @app.command()
 def tasks() -> None:
     """List the registered tasks and their specs."""
@@ -237,15 +255,27 @@ def robot(
             "0: idle CPUs poll; -1: no request).",
         ),
     ] = 0,
+    cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    control_cpu: Annotated[
+        int | None,
+        typer.Option(
+            min=0,
+            help="Run the control loop alone on this CPU (its other threads keep --cpus).",
+        ),
+    ] = None,
 ) -> None:
     """Serve a simulated robot on the link (observations, commands, reset queries)."""
     from robot_io.robot import main
 
     _check_task(task)
     _check_pacing(pacing)
+    if control_cpu is not None and control_cpu >= (os.cpu_count() or 1):
+        _fail(f"--control-cpu {control_cpu}: this machine has CPUs 0-{(os.cpu_count() or 1) - 1}")
+    _place(cpus)
     main(
         task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz,
         peer=peer, cpu_latency_us=None if cpu_latency_us < 0 else cpu_latency_us,
+        control_cpu=control_cpu,
     )  # fmt: skip
 
 
@@ -256,11 +286,13 @@ def actor(
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
     index: Annotated[int, typer.Option(min=0, help="Actor (and robot) index.")] = 0,
     peer: Annotated[bool, typer.Option(help=PEER_HELP)] = False,
+    cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
 ) -> None:
     """Drive robot <index> with the newest policy; ship transitions to the learner."""
     from robot_io.actor import main
     from service.runner import JobSpec
 
+    _place(cpus)
     js = JobSpec.load(spec)
     out = main(
         job, connect, js.actor, index=index, realtime=js.pacing == "realtime", peer=peer,
@@ -276,12 +308,14 @@ def human(
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
     task: Annotated[str, typer.Option(help="Task, when no --spec is given.")] = "lift",
     robot: Annotated[int, typer.Option(min=0, help="Robot index to supervise.")] = 0,
+    cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
 ) -> None:
     """A simulated human: takes over robot <robot> with the scripted expert when the policy
     makes no progress or nears the workspace limits (the teleop protocol)."""
     from robot_io.human import HumanConfig, main
     from service.runner import JobSpec
 
+    _place(cpus)
     if spec is not None:
         js = JobSpec.load(spec)
         task, cfg = js.train.task, js.human
@@ -297,11 +331,13 @@ def learner(
     spec: Annotated[Path, typer.Option(help="job.json written by `hilserve run`.")],
     out: Annotated[Path, typer.Option(help="Run directory (checkpoints/, policy/).")],
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
+    cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
 ) -> None:
     """Train SAC from transitions on the link; publish weights; checkpoint (resumes)."""
     from learners.process import main
     from service.runner import JobSpec
 
+    _place(cpus)
     js = JobSpec.load(spec)
     main(job, connect, js.train, str(out), publish_every=js.publish_every)
 
@@ -322,10 +358,12 @@ def record(
             "to the recorder directly, not through the router."
         ),
     ] = False,
+    cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
 ) -> None:
     """Record every message of a job to chunked, zstd-compressed MCAP."""
     from robot_io.recorder import main
 
+    _place(cpus)
     meta = {}
     if spec is not None:
         d = json.loads(spec.read_text())
@@ -359,7 +397,8 @@ def run(
         Path | None,
         typer.Option(
             help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}, '
-            '"link" (client or peer), "cpu_latency_us" (int or null).'
+            '"link" (client or peer), "cpu_latency_us" (int or null), "cpu_placement" '
+            "(isolate or none)."
         ),
     ] = None,
     resume: Annotated[
@@ -392,7 +431,7 @@ def run(
     overrides = json.loads(config.read_text()) if config else {}
     actor_over = overrides.pop("actor", {})
     human_cfg = HumanConfig(**overrides.pop("human", {}))
-    extra_keys = ("publish_every", "flush_every_s", "link", "cpu_latency_us")
+    extra_keys = ("publish_every", "flush_every_s", "link", "cpu_latency_us", "cpu_placement")
     extra = {k: overrides.pop(k) for k in extra_keys if k in overrides}
     train_cfg = TrainConfig(
         task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,

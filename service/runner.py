@@ -26,7 +26,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
+from robot_io import cpus
 from robot_io.actor import ActorConfig
+from robot_io.cpus import PLACEMENTS, Placement
 from robot_io.human import HumanConfig
 from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, is_loopback, open_router
 from robot_io.messages import Metrics
@@ -60,12 +62,24 @@ class JobSpec:
     polling, so a process that waited for the other one resumes at full speed. None makes
     no request. Without write access to /dev/cpu_dma_latency the processes run without it
     and their log says so."""
+    cpu_placement: str = "auto"
+    """"isolate": each robot's control loop runs alone on a core of its own and every other
+    thread of the job (actors, learner, recorder, zenoh's threads, the runner's router)
+    shares the remaining cores, where the machine has at least robots + 1 cores. "auto":
+    the same where it has robots + 2, so the learner does not share a single core with the
+    actors. "none": the scheduler places every thread. See :mod:`robot_io.cpus`. The runner
+    logs a ``cpu_placement`` event either way: where each thread went, or why nothing was
+    placed."""
 
     def __post_init__(self) -> None:
         if self.link not in ("client", "peer"):
             raise ValueError(f"link must be client or peer, not {self.link!r}")
         if self.cpu_latency_us is not None and self.cpu_latency_us < 0:
             raise ValueError(f"cpu_latency_us must be >= 0 or null, not {self.cpu_latency_us}")
+        if self.cpu_placement not in PLACEMENTS:
+            raise ValueError(
+                f"cpu_placement must be one of {', '.join(PLACEMENTS)}, not {self.cpu_placement!r}"
+            )
 
     def to_dict(self) -> dict:
         return {
@@ -81,6 +95,7 @@ class JobSpec:
             "camera_hz": self.camera_hz,
             "link": self.link,
             "cpu_latency_us": self.cpu_latency_us,
+            "cpu_placement": self.cpu_placement,
         }
 
     @classmethod
@@ -104,8 +119,19 @@ def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
 
-def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -> dict:
-    """The argv of every process of a job, by name (``robot/0``, ``actor/0``...)."""
+def placement(spec: JobSpec, connect: str) -> Placement | None:
+    """Where the job's threads run (:mod:`robot_io.cpus`), for processes on this machine;
+    None: the scheduler decides."""
+    if spec.cpu_placement == "none" or not is_loopback(connect):
+        return None
+    return cpus.plan(spec.num_actors, shared_min=cpus.SHARED_MIN[spec.cpu_placement])
+
+
+def role_commands(
+    spec_path: Path, spec: JobSpec, connect: str, run_dir: Path, place: Placement | None = None
+) -> dict:
+    """The argv of every process of a job, by name (``robot/0``, ``actor/0``...); with
+    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``."""
     base = [sys.executable, "-m", "service.cli"]
     common = ["--job", spec.job, "--connect", connect]
     cmds = {
@@ -139,6 +165,11 @@ def role_commands(spec_path: Path, spec: JobSpec, connect: str, run_dir: Path) -
         for name, argv in cmds.items():
             if name.startswith(("robot/", "actor/", "recorder/")):
                 argv.append("--peer")
+    if place is not None:
+        for name, argv in cmds.items():
+            argv += ["--cpus", cpus.format_cpus(place.shared)]
+            if name.startswith("robot/"):
+                argv += ["--control-cpu", str(place.control[int(name.split("/")[1])])]
     return cmds
 
 
@@ -162,13 +193,17 @@ class JobRunner:
         endpoint: str | None = None,
         max_restarts: int = 0,
         on_update=None,
+        allow_placement: bool = True,
     ):
         """``router``/``endpoint``: use a router session that already exists (the
         service's) instead of opening one. ``max_restarts``: respawn a process that exits
         or stops heartbeating, this many times in all (the learner resumes from its
         checkpoint, an actor continues its numbering). ``on_update(kind, **info)`` is called
-        from the runner's thread on state changes and progress."""
+        from the runner's thread on state changes and progress. ``allow_placement`` False:
+        place no threads, whatever the spec says (the service: another job holds the
+        isolated cores)."""
         self.spec = spec
+        self.allow_placement = allow_placement
         self._router_given = router
         self.max_restarts = max_restarts
         self.restarts = 0
@@ -241,6 +276,31 @@ class JobRunner:
         (self.dir / "pids.json").write_text(json.dumps(pids))
 
     def run(self) -> RunResult:
+        self.place = placement(self.spec, self.endpoint) if self.allow_placement else None
+        # the router's threads, when this process opens it, stay off the robots' cores too
+        own = self.place.shared if self.place and self._router_given is None else None
+        with cpus.restricted(None if own is None else set(own)):
+            return self._run()
+
+    def _note_placement(self) -> None:
+        if self.place is not None:
+            self.event(
+                "cpu_placement", control=list(self.place.control), shared=list(self.place.shared)
+            )
+        elif self.spec.cpu_placement != "none" and is_loopback(self.endpoint):
+            if not self.allow_placement:
+                why = "another job's robots hold the isolated cores"
+            elif not cpus.supported():
+                why = "no sched_setaffinity on this system"
+            else:
+                need = self.spec.num_actors + cpus.SHARED_MIN[self.spec.cpu_placement]
+                why = (
+                    f"{len(cpus.available())} CPUs for {self.spec.num_actors} robot(s); "
+                    f"cpu_placement {self.spec.cpu_placement} needs {need}"
+                )
+            self.event("cpu_placement", control=[], shared=[], reason=f"not placed: {why}")
+
+    def _run(self) -> RunResult:
         self.router = self._router_given or open_router(self.endpoint)
         self.log = MetricsLog(self.dir / "metrics.jsonl")
         self.monitor = LivenessMonitor(self.router, self.keys, hang_after_s=self.hang_after_s)
@@ -251,7 +311,8 @@ class JobRunner:
         bar = None
         reason: str | None = None
         try:
-            cmds = role_commands(spec_path, self.spec, self.endpoint, self.dir)
+            self._note_placement()
+            cmds = role_commands(spec_path, self.spec, self.endpoint, self.dir, self.place)
             self.cmds = cmds
             for name, argv in cmds.items():
                 self._spawn(name, argv)

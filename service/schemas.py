@@ -106,6 +106,14 @@ class JobSpecIn(BaseModel):
         "(Linux PM QoS, /dev/cpu_dma_latency): 0 keeps idle CPUs polling, so the lockstep "
         "loop does not slow down after each wait; null makes no request.",
     )  # fmt: skip
+    cpu_placement: Literal["auto", "isolate", "none"] = Field(
+        "auto",
+        description="'isolate': each robot's control loop runs alone on a core of its own and "
+        "the job's other threads share the rest, where the machine has robots + 1 cores (one "
+        "job at a time; the job's events say where it ran). 'auto': the same where it has "
+        "robots + 2, so the learner keeps more than one core. 'none': the scheduler places "
+        "every thread.",
+    )
     num_actors: int = Field(1, ge=1, le=1, description="Actors (and robots); one for now.")
     seed: int = Field(0, ge=0)
     pacing: Literal["lockstep", "realtime"] = "lockstep"

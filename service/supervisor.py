@@ -53,7 +53,8 @@ def spec_to_runner(
                    human=HumanConfig(**spec.get("human", {})),
                    camera_hz=spec.get("camera_hz", 0.0),
                    link=spec.get("link", "peer"),
-                   cpu_latency_us=spec.get("cpu_latency_us", 0))  # fmt: skip
+                   cpu_latency_us=spec.get("cpu_latency_us", 0),
+                   cpu_placement=spec.get("cpu_placement", "auto"))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:
@@ -84,6 +85,8 @@ class Supervisor:
         self.endpoint = settings.router_connect or settings.router_listen
         self.runners: dict[str, JobRunner] = {}
         self.threads: dict[str, threading.Thread] = {}
+        self._placed: str | None = None
+        """The running job whose robots hold the isolated cores (one job at a time)."""
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
@@ -184,9 +187,13 @@ class Supervisor:
                 j = self.store.get_job(job.id)
                 self.store.update_job(job.id, restarts=(j.restarts if j else 0) + 1)
 
+        allow = self._placed is None or self._placed not in self.threads
+        if allow and spec.cpu_placement != "none":
+            self._placed = job.id
         runner = JobRunner(
             spec, job.run_dir, progress=False, router=self.router, endpoint=self.endpoint,
             max_restarts=self.settings.max_restarts, on_update=on_update,
+            allow_placement=allow,
         )  # fmt: skip
         self.runners[job.id] = runner
 

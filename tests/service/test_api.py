@@ -101,6 +101,8 @@ def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
         assert r.status_code == 422 and "gama" in r.text
         r = c.post("/v1/jobs", json={"task": "lift", "cpu_latency_us": -1})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "cpu_latency_us"]
+        r = c.post("/v1/jobs", json={"task": "lift", "cpu_placement": "spread"})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "cpu_placement"]
         r = c.post("/v1/jobs", json={"task": "lift", "datasets": ["ds-nope"]})
         assert r.status_code == 422 and "unknown dataset id 'ds-nope'" in r.text
         r = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "stack"})

@@ -16,6 +16,7 @@ from mcap.reader import make_reader
 
 from learners.sac import SACConfig
 from learners.trainer import TrainConfig
+from robot_io import cpus
 from robot_io.actor import ActorConfig
 from robot_io.link import Keys, open_session
 from robot_io.messages import DecodeError, TransitionBatch, decode
@@ -57,7 +58,10 @@ def actor_sent(runner) -> int:
 
 def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos, tmp_path):
     steps = 240
-    runner = JobRunner(small_spec("e2e", lift_demos, steps), tmp_path / "run", progress=False)
+    spec = small_spec("e2e", lift_demos, steps)
+    spec.cpu_placement = "isolate"  # on 2 cores: the robot's loop on CPU 1, the rest on 0
+    cpus_before = cpus.available()
+    runner = JobRunner(spec, tmp_path / "run", progress=False)
     th, out = start(runner)
     wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
     # garbage on every key of the job while it runs
@@ -75,6 +79,16 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
     assert result.ok, result.reason
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     hb = {k: Counter(v["counters"]) for k, v in summary["heartbeats"].items()}
+
+    # each robot's loop ran on a core of its own, and the runner gave its threads back
+    (placed,) = [e for e in summary["events"] if e["event"] == "cpu_placement"]
+    if cpus.plan(1) is not None:
+        assert placed["control"] == [max(cpus_before)], placed
+        assert hb["robot/0"]["control_cpu"] == placed["control"][0]
+        assert max(cpus_before) not in placed["shared"]
+    else:
+        assert placed["reason"].startswith("not placed"), placed
+    assert cpus.available() == cpus_before
 
     # the run went on, and every receiver dropped and counted what it could not decode
     assert hb["robot/0"]["dropped.action_command"] >= 2
@@ -216,3 +230,29 @@ def test_robot_processes_get_the_jobs_cpu_latency_request(tmp_path):
     assert argv[argv.index("--cpu-latency-us") + 1] == "-1"  # the robot CLI's "no request"
     with pytest.raises(ValueError, match="cpu_latency_us must be >= 0"):
         JobSpec(job="q", train=TrainConfig(task="lift"), actor=ActorConfig(), cpu_latency_us=-3)
+
+
+def test_placed_jobs_give_each_robot_a_core_and_every_other_process_the_rest(tmp_path):
+    from robot_io.cpus import Placement
+    from service.runner import placement, role_commands
+
+    spec = JobSpec(job="c", train=TrainConfig(task="lift"), actor=ActorConfig(), num_actors=2)
+    assert spec.cpu_placement == "auto"  # the default: isolate where robots + 2 cores
+    place = Placement(control=(3, 2), shared=(0, 1))
+    cmds = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path, place)
+    for name, argv in cmds.items():
+        assert argv[argv.index("--cpus") + 1] == "0,1", name
+    assert cmds["robot/0"][cmds["robot/0"].index("--control-cpu") + 1] == "3"
+    assert cmds["robot/1"][cmds["robot/1"].index("--control-cpu") + 1] == "2"
+    assert not any("--control-cpu" in a for n, a in cmds.items() if not n.startswith("robot/"))
+    unplaced = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
+    assert not any("--cpus" in argv for argv in unplaced.values())
+    assert placement(spec, "tcp/10.0.0.5:7447") is None  # processes elsewhere: not ours to place
+    got = placement(spec, "tcp/127.0.0.1:7447")
+    assert got == cpus.plan(2, shared_min=2)  # auto: only with 2 cores left to share
+    assert got is None or len(got.shared) >= 2
+    spec.cpu_placement = "none"
+    assert JobSpec.from_dict(spec.to_dict()).cpu_placement == "none"
+    assert placement(spec, "tcp/127.0.0.1:7447") is None
+    with pytest.raises(ValueError, match="cpu_placement must be one of auto, isolate, none"):
+        JobSpec(job="c", train=TrainConfig(task="lift"), actor=ActorConfig(), cpu_placement="x")
