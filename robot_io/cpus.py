@@ -30,8 +30,9 @@ has robots + 2, so that the job's other threads, the learner's among them, share
 two cores. "none": the scheduler places every thread.
 
 Why "auto" leaves a 2-core machine alone: there the learner would share one core with the
-actor, recorder and router. In the demo job (30,000 steps, 2026-12-16) the actor stepped
-faster, the learner fell behind, and the job took 8m00s against 6m46s unplaced."""
+actor, recorder and router. In the demo job (30,000 steps, 2026-12-16) the actor finished
+its steps 46 s sooner placed than unplaced, but the learner fell behind: 2m04s from the
+last step to the job's end, against 1m05s. The job took 8m00s against 7m47s."""
 
 SHARED_MIN = {"isolate": 1, "auto": 2}
 """Cores each placement wants left to share, beyond the robots' own."""
