@@ -13,8 +13,9 @@ threads to the shared cores before it opens zenoh (:func:`restrict_process`), so
 threads start there. A robot then moves its control loop alone onto its own core
 (:func:`pin_thread`) just before the loop starts.
 
-Linux only (``os.sched_setaffinity``). Elsewhere, or with fewer cores than robots + 1,
-:func:`plan` returns None and nothing is placed.
+Linux only (``os.sched_setaffinity``). Elsewhere, or with fewer cores than the robots plus
+the shared cores a placement asks for (:data:`SHARED_MIN`), :func:`plan` returns None and
+nothing is placed.
 """
 
 from __future__ import annotations

@@ -398,7 +398,7 @@ def run(
         typer.Option(
             help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}, '
             '"link" (client or peer), "cpu_latency_us" (int or null), "cpu_placement" '
-            "(isolate or none)."
+            "(auto, isolate or none)."
         ),
     ] = None,
     resume: Annotated[
