@@ -275,10 +275,10 @@ class ChannelInbox[M: Message]:
                 self._put_wake()
 
     def _put_wake(self) -> None:
+        self.counters["wakes"] += 1  # first: the woken reader may read the counters at once
         self._session.put(
             self.key, b"", attachment=WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL
         )
-        self.counters["wakes"] += 1
 
     def _decode(self, sample: zenoh.Sample) -> M | None:
         att = sample.attachment

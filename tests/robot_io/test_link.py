@@ -153,11 +153,19 @@ def test_channel_inbox_times_out_wakes_on_demand_and_keeps_its_wakes_local(route
         assert inbox.counters["dropped.heartbeat"] == 1  # the one between them
         time.sleep(0.5)
         assert inbox.drain() == [] and inbox.counters["dropped.heartbeat"] == 2
-        threading.Timer(0.2, inbox.wake).start()
+        wakes = inbox.counters["wakes"]
+
+        def wake_once_blocked():  # a wake() before the reader blocks needs no wake sample
+            until = time.monotonic() + 30
+            while not inbox._blocked and time.monotonic() < until:
+                time.sleep(0.01)
+            inbox.wake()
+
+        threading.Thread(target=wake_once_blocked).start()
         t = time.monotonic()
         assert inbox.get(timeout=60) is None
         assert time.monotonic() - t < 30  # woken, not timed out
-        assert inbox.counters["wakes"] >= 2
+        assert inbox.counters["wakes"] == wakes + 1  # a wake sample ended the blocked recv
         time.sleep(0.5)
         assert b"" not in seen and len(seen) == 4  # the writer's own puts only
         # closed from another thread while its reader waits: the reader gets None
