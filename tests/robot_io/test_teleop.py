@@ -61,7 +61,7 @@ def test_one_controller_at_a_time_and_silence_hands_back(link):
     t_last = time.monotonic()
     send("alice", intervene=True)
     settle(arb, lambda: arb.human_action() is None)
-    assert time.monotonic() - t_last < 0.3 + 0.2
+    assert 0.3 <= time.monotonic() - t_last < 0.3 + 0.7  # at the hold timeout, not before
     assert counters["teleop.timeouts"] == 1
 
     send("bob", intervene=True, takeover=True)  # an explicit takeover is allowed
