@@ -58,6 +58,11 @@ def available() -> set[int]:
     return set(range(os.cpu_count() or 1))
 
 
+def needed(num_robots: int, shared_min: int = 1) -> int:
+    """How many CPUs :func:`plan` needs to place ``num_robots`` robots."""
+    return num_robots + max(shared_min, 1)
+
+
 def plan(num_robots: int, cpus: set[int] | None = None, shared_min: int = 1) -> Placement | None:
     """The highest-numbered CPUs for the robots' control loops, the rest shared; None where
     placement is unsupported or fewer than ``num_robots + shared_min`` CPUs are available."""
@@ -66,7 +71,7 @@ def plan(num_robots: int, cpus: set[int] | None = None, shared_min: int = 1) -> 
     if not supported():
         return None
     cpus = sorted(available() if cpus is None else cpus)
-    if len(cpus) < num_robots + max(shared_min, 1):
+    if len(cpus) < needed(num_robots, shared_min):
         return None
     return Placement(control=tuple(cpus[::-1][:num_robots]), shared=tuple(cpus[:-num_robots]))
 

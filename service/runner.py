@@ -293,7 +293,7 @@ class JobRunner:
             elif not cpus.supported():
                 why = "no sched_setaffinity on this system"
             else:
-                need = self.spec.num_actors + cpus.SHARED_MIN[self.spec.cpu_placement]
+                need = cpus.needed(self.spec.num_actors, cpus.SHARED_MIN[self.spec.cpu_placement])
                 why = (
                     f"{len(cpus.available())} CPUs for {self.spec.num_actors} robot(s); "
                     f"cpu_placement {self.spec.cpu_placement} needs {need}"
