@@ -3,6 +3,11 @@ beside SAC from scratch and BC on the same demos, several seeds, two runs at a t
 
     .venv/bin/python -m benchmarks.learning --out runs/bench/learning [--seeds 0 1 2] [--steps 30000]
     .venv/bin/python -m benchmarks.learning --out runs/bench/ablation --methods ablations --seeds 0
+    .venv/bin/python -m benchmarks.learning --out runs/bench/link --methods link --seeds 0 1 2
+
+``--methods link`` runs the same recipe in one process and as a whole ``hilserve run`` job
+(robot, actor, learner and recorder as separate processes over zenoh on loopback), the same
+seeds, demos and evaluation seeds, in one run.
 
 Writes per-run directories, ``results.json``, ``results.md`` (the table for docs/BENCHMARKS.md)
 and ``curves.png``.
@@ -85,8 +90,50 @@ ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
 }
 
 
+# The same recipe as a whole job over the link: JobRunner, as `hilserve run` starts it.
+LINK: dict[str, tuple[str, bool, dict, dict]] = {
+    "sac+demos": METHODS["sac+demos"],
+    "sac+demos over the link": ("link", True, {}, {}),
+}
+
+
+def _run_link(job: dict) -> dict:
+    from learners.sac import SACConfig
+    from learners.trainer import TrainConfig
+    from robot_io.actor import ActorConfig
+    from service.runner import JobRunner, JobSpec
+
+    _, _, tkw, skw = job["method"]
+    common = {
+        "task": "lift",
+        "steps": job["steps"],
+        "seed": job["seed"],
+        "eval_every": job["eval_every"],
+        "eval_episodes": job["episodes"],
+        "final_eval_episodes": job["episodes"],
+    }
+    spec = JobSpec(
+        job=f"bench-link-s{job['seed']}",
+        train=TrainConfig(**common, demos=[job["demos"]], sac=SACConfig(**skw), **tkw),
+        actor=ActorConfig(**common, eval_at_start=True),
+    )
+    t = time.time()
+    result = JobRunner(spec, job["dir"], progress=False).run()
+    if not result.ok:
+        raise RuntimeError(f"{job['name']} seed {job['seed']}: {result.reason}")
+    summary = {**result.summary, "name": job["name"], "seed": job["seed"], "dir": job["dir"]}
+    summary["wall_s"] = time.time() - t
+    print(f"[{time.strftime('%H:%M:%S')}] {job['name']} seed {job['seed']}: final "
+          f"{summary['final_eval']['success_rate']:.2f} steps_to_90 {summary.get('steps_to_90')} "
+          f"lost {summary['lost_transitions']} ({summary['wall_s']:.0f}s)", flush=True)  # fmt: skip
+    return summary
+
+
 def _run(job: dict) -> dict:
     import torch
+
+    if job["method"][0] == "link":
+        return _run_link(job)
 
     from learners.bc import BCConfig
     from learners.sac import SACConfig
@@ -131,7 +178,7 @@ def _stays(
 
 
 def table_algo(name: str) -> str:
-    return {**METHODS, **ABLATIONS}[name][0]
+    return {**METHODS, **ABLATIONS, **LINK}[name][0]
 
 
 def summarise(results: list[dict], names: list[str]) -> str:
@@ -177,7 +224,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--out", default="runs/bench/learning")
-    ap.add_argument("--methods", default="main", help="main | ablations | comma-separated names")
+    ap.add_argument(
+        "--methods", default="main", help="main | ablations | link | comma-separated names"
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--steps", type=int, default=30_000)
     ap.add_argument("--eval-every", type=int, default=2_500)
@@ -205,9 +254,9 @@ def main() -> None:
     )
     args = ap.parse_args()
 
-    table = {"main": METHODS, "ablations": ABLATIONS}.get(args.methods)
+    table = {"main": METHODS, "ablations": ABLATIONS, "link": LINK}.get(args.methods)
     if table is None:
-        table = {n: {**METHODS, **ABLATIONS}[n] for n in args.methods.split(",")}
+        table = {n: {**METHODS, **ABLATIONS, **LINK}[n] for n in args.methods.split(",")}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     demos = args.demos or str(out / "demos")
@@ -244,6 +293,8 @@ def main() -> None:
     # The first method's seeds first (the headline figure), then the short BC runs.
     first = next(iter(table))
     jobs.sort(key=lambda j: (j["name"] != first, j["method"][0] != "bc"))
+    if any(m[0] == "link" for m in table.values()):  # each seed's pair side by side
+        jobs.sort(key=lambda j: j["seed"])
     if args.summarise_only:
         results = []
         for j in jobs:

@@ -256,6 +256,42 @@ def step_split(report: dict) -> dict[str, float]:
     }
 
 
+def swap_summary(swaps: list[tuple[float, float]], target_ms: float = 50.0) -> dict:
+    """Every swap of a run pooled: (publish -> in use, publish -> arrived) in ms each. The
+    part after arrival is the wait for the actor loop's next step."""
+    total = np.asarray([a for a, _ in swaps])
+    delivery = np.asarray([b for _, b in swaps])
+    wait = total - delivery
+    worst = int(np.argmax(total))
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return float(np.percentile(a, q))
+
+    return {
+        "n": len(swaps),
+        "p50": pct(total, 50),
+        "p99": pct(total, 99),
+        "max": float(total[worst]),
+        "over_target": int((total > target_ms).sum()),
+        "target_ms": target_ms,
+        "delivery_p50": pct(delivery, 50),
+        "delivery_p99": pct(delivery, 99),
+        "wait_p50": pct(wait, 50),
+        "wait_p99": pct(wait, 99),
+        "worst_split": (float(delivery[worst]), float(wait[worst])),
+    }
+
+
+def swap_text(s: dict) -> str:
+    return (
+        f"  pooled over all {s['n']} swaps: p50 {s['p50']:.1f} ms, p99 {s['p99']:.1f} ms, "
+        f"max {s['max']:.1f} ms; {s['over_target']} over {s['target_ms']:.0f} ms\n"
+        f"  publish -> arrived (decoded): p50 {s['delivery_p50']:.1f}, p99 {s['delivery_p99']:.1f} ms; "
+        f"arrived -> in use: p50 {s['wait_p50']:.1f}, p99 {s['wait_p99']:.1f} ms; "
+        f"the slowest swap: {s['worst_split'][0]:.1f} + {s['worst_split'][1]:.1f} ms"
+    )
+
+
 def usage_per_step(report: dict) -> dict[str, dict[str, float]]:
     """Each process's CPU ms and context switches per env step of a link round (the actor's
     over its training loop; the robot's and the recorder's from their heartbeats just
@@ -593,6 +629,10 @@ def main() -> None:
             print(
                 f"Weights swap latency (publish -> in use): p50 {statistics.median([x['p50'] for x in lat]):.1f} ms, p99 {max(x['p99'] for x in lat):.1f} ms (worst round), {sum(x['n'] for x in lat)} swaps"
             )
+        swaps = [sw for rs in reports.values() for r in rs for sw in r.get("swaps_ms", [])]
+        if swaps:
+            results["swaps"] = swap_summary(swaps)
+            print(swap_text(results["swaps"]))
         results["overhead"] = {"table": ov, "reports": reports, "recorder_cost": rec_cost}
     (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
 

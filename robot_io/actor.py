@@ -183,6 +183,7 @@ class PolicySlot:
         self.counters = counters
         self._lock = threading.Lock()
         self._latest: PolicyWeights | None = None
+        self._arrived = 0.0
         self.session, self.key = session, keys.policy
         self._sub = session.declare_subscriber(keys.policy, self._on_sample)
 
@@ -201,14 +202,20 @@ class PolicySlot:
             return
         with self._lock:
             if self._latest is None or msg.version > self._latest.version:
-                self._latest = msg
+                self._latest, self._arrived = msg, time.time()
             else:
                 self.counters["policy_superseded"] += 1
 
     def take(self, newer_than: int) -> PolicyWeights | None:
+        got = self.take_timed(newer_than)
+        return None if got is None else got[0]
+
+    def take_timed(self, newer_than: int) -> tuple[PolicyWeights, float] | None:
+        """The newest weights if newer than ``newer_than``, with the wall-clock time they
+        arrived here (decoded)."""
         with self._lock:
             if self._latest is not None and self._latest.version > newer_than:
-                return self._latest
+                return self._latest, self._arrived
         return None
 
     def close(self) -> None:
@@ -273,7 +280,10 @@ class Actor:
         self.policy = None  # what acts: the module, or its numpy form (learners.inference)
         self._module: nn.Module | None = None
         self.version = 0
+        # publish -> in use, and publish -> arrived here (decoded); the rest is the wait for
+        # the loop's next step (or the end of a reset or an evaluation)
         self.swap_latencies: list[float] = []
+        self.swap_delivery: list[float] = []
         self.rng = np.random.default_rng(cfg.seed + 7919 * index)
         # the policy's exploration noise, one stream across weight swaps
         self.noise_rng = np.random.default_rng([cfg.seed, index, 1])
@@ -299,15 +309,17 @@ class Actor:
         self.metrics_pub.put(encode(msg))
 
     def maybe_swap(self) -> None:
-        msg = self.slot.take(self.version)
-        if msg is None:
+        got = self.slot.take_timed(self.version)
+        if got is None:
             return
+        msg, arrived = got
         module = load_policy(msg, into=self._module)
         if module is not self._module:
             self._module, self.policy = module, fast_policy(module, self.noise_rng)
         self.version = msg.version
         self.counters["policy_swaps"] += 1
         self.swap_latencies.append(time.time() - msg.stamp)
+        self.swap_delivery.append(arrived - msg.stamp)
 
     def flush(self) -> None:
         if not self._batch:
@@ -537,6 +549,11 @@ class Actor:
             "synced": synced,
             "policy_swaps": len(self.swap_latencies),
             "swap_latency_ms": _percentiles(self.swap_latencies),
+            "swap_delivery_ms": _percentiles(self.swap_delivery),
+            "swaps_ms": [  # each swap: (publish -> in use, publish -> arrived)
+                (round(a * 1e3, 3), round(b * 1e3, 3))
+                for a, b in zip(self.swap_latencies, self.swap_delivery, strict=True)
+            ],
             "counters": dict(self.counters),
         }
 

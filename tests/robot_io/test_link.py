@@ -305,3 +305,41 @@ def test_a_hung_process_is_reported_hung_and_a_killed_one_dead(router):
             proc.kill()
         proc.wait()
         monitor.close()
+
+
+def test_the_policy_slot_keeps_the_newest_weights_and_when_they_arrived(router):
+    """Weights over a real link: an older version after a newer one is superseded, a
+    malformed payload is dropped and counted, and ``take_timed`` gives the time the newest
+    arrived (after its publish stamp, before the take)."""
+    from collections import Counter
+
+    from robot_io.actor import PolicySlot
+    from robot_io.messages import PolicyWeights, encode
+
+    endpoint, _ = router
+    reader, writer = open_session(endpoint), open_session(endpoint)
+    counters = Counter()
+    slot = PolicySlot(reader, Keys("t"), counters)
+    try:
+        time.sleep(0.5)
+        assert slot.take(-1) is None and slot.take_timed(-1) is None
+        stamps = {}
+        for v in (2, 1, 3):
+            msg = PolicyWeights(seq=v, version=v, config={}, data=b"w" * 1000)
+            stamps[v] = msg.stamp
+            writer.put(Keys("t").policy, encode(msg))
+            time.sleep(0.2)
+        writer.put(Keys("t").policy, b"\x00not weights")
+        deadline = time.monotonic() + 10
+        while counters["dropped.policy_weights"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        msg, arrived = slot.take_timed(0)
+        assert msg.version == 3 and msg.data == b"w" * 1000
+        assert stamps[3] <= arrived <= time.time()
+        assert counters["policy_superseded"] == 1  # version 1, after 2
+        assert counters["dropped.policy_weights"] == 1
+        assert slot.take(3) is None  # nothing newer than what the actor holds
+    finally:
+        slot.close()
+        reader.close()
+        writer.close()
