@@ -95,15 +95,28 @@ LINK: dict[str, tuple[str, bool, dict, dict]] = {
     "sac+demos": METHODS["sac+demos"],
     "sac+demos over the link": ("link", True, {}, {}),
 }
+# ActorConfig overrides ride in the TrainConfig overrides' "actor" entry.
+LINK_ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
+    "sac+demos over the link without the safety layer": (
+        "link",
+        True,
+        {"actor": {"safety": {"enabled": False}}},
+        {},
+    ),
+}
 
 
 def _run_link(job: dict) -> dict:
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
     from robot_io.actor import ActorConfig
+    from robot_io.safety import SafetyConfig
     from service.runner import JobRunner, JobSpec
 
     _, _, tkw, skw = job["method"]
+    tkw = dict(tkw)
+    actor_over = dict(tkw.pop("actor", {}))
+    safety = SafetyConfig(**actor_over.pop("safety", {}))
     common = {
         "task": "lift",
         "steps": job["steps"],
@@ -113,9 +126,9 @@ def _run_link(job: dict) -> dict:
         "final_eval_episodes": job["episodes"],
     }
     spec = JobSpec(
-        job=f"bench-link-s{job['seed']}",
+        job=f"bench-{Path(job['dir']).name}".replace("+", "-").replace(",", ""),
         train=TrainConfig(**common, demos=[job["demos"]], sac=SACConfig(**skw), **tkw),
-        actor=ActorConfig(**common, eval_at_start=True),
+        actor=ActorConfig(**common, eval_at_start=True, safety=safety, **actor_over),
     )
     t = time.time()
     result = JobRunner(spec, job["dir"], progress=False).run()
@@ -178,7 +191,7 @@ def _stays(
 
 
 def table_algo(name: str) -> str:
-    return {**METHODS, **ABLATIONS, **LINK}[name][0]
+    return {**METHODS, **ABLATIONS, **LINK, **LINK_ABLATIONS}[name][0]
 
 
 def summarise(results: list[dict], names: list[str]) -> str:
@@ -256,7 +269,8 @@ def main() -> None:
 
     table = {"main": METHODS, "ablations": ABLATIONS, "link": LINK}.get(args.methods)
     if table is None:
-        table = {n: {**METHODS, **ABLATIONS, **LINK}[n] for n in args.methods.split(",")}
+        every = {**METHODS, **ABLATIONS, **LINK, **LINK_ABLATIONS}
+        table = {n: every[n] for n in args.methods.split(",")}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     demos = args.demos or str(out / "demos")

@@ -35,6 +35,25 @@ def plot_learning_curve(metrics: str | Path, out: str | Path, title: str = "") -
     return Path(out)
 
 
+def align_evals(runs: list[list[dict]]):
+    """Evaluation rows of several runs as (steps, success grid runs x steps). Runs with as
+    many evaluations each are aligned by order, at each evaluation's median step: over the
+    link an actor evaluates at the end of the first episode past each ``eval_every``, so the
+    runs' steps differ by a few. Otherwise by exact step, NaN where a run has none."""
+    import numpy as np
+
+    if len({len(r) for r in runs}) == 1:
+        steps = [float(np.median([r[k]["step"] for r in runs])) for k in range(len(runs[0]))]
+        return steps, np.array([[e["success_rate"] for e in r] for r in runs], dtype=float)
+    steps = sorted({e["step"] for r in runs for e in r})
+    grid = np.full((len(runs), len(steps)), np.nan)
+    for i, r in enumerate(runs):
+        by_step = {e["step"]: e["success_rate"] for e in r}
+        for j, s in enumerate(steps):
+            grid[i, j] = by_step.get(s, np.nan)
+    return steps, grid
+
+
 def plot_curves(
     groups: dict[str, list[str | Path]],
     out: str | Path,
@@ -52,12 +71,7 @@ def plot_curves(
         runs = [r for r in runs if r]
         if not runs:
             continue
-        steps = sorted({e["step"] for r in runs for e in r})
-        grid = np.full((len(runs), len(steps)), np.nan)
-        for i, r in enumerate(runs):
-            by_step = {e["step"]: e["success_rate"] for e in r}
-            for j, s in enumerate(steps):
-                grid[i, j] = by_step.get(s, np.nan)
+        steps, grid = align_evals(runs)
         med = np.nanmedian(grid, axis=0)
         ax.plot(steps, med, marker="o", ms=3, label=f"{label} (n={len(runs)})")
         ax.fill_between(steps, np.nanmin(grid, axis=0), np.nanmax(grid, axis=0), alpha=0.2)

@@ -120,3 +120,26 @@ def test_success_bonus_lands_on_the_successful_demo_steps_only(lift_demos):
     assert done.any() and (~done).any()
     np.testing.assert_allclose(bonus.reward[done], plain.reward[done] + 5.0)
     np.testing.assert_array_equal(bonus.reward[~done], plain.reward[~done])
+
+
+def test_curves_align_link_evaluations_by_order_and_others_by_step(tmp_path):
+    """Over the link each seed evaluates a few steps past each eval_every: the k-th
+    evaluations are one point, at their median step. Runs with different evaluation
+    counts keep exact steps, NaN where a run has none. The plot is a real PNG."""
+    from learners.plots import align_evals, plot_curves
+
+    a = [{"step": s, "success_rate": r} for s, r in ((0, 0.9), (5019, 0.8), (10078, 1.0))]
+    b = [{"step": s, "success_rate": r} for s, r in ((0, 0.7), (5031, 0.6), (10028, 0.9))]
+    steps, grid = align_evals([a, b])
+    assert steps == [0.0, 5025.0, 10053.0]
+    assert grid.tolist() == [[0.9, 0.8, 1.0], [0.7, 0.6, 0.9]]
+    steps, grid = align_evals([a, b[:2]])
+    assert steps == [0, 5019, 5031, 10078]
+    assert np.isnan(grid[1, 1]) and grid[1, 2] == 0.6 and np.isnan(grid[1, 3])
+    paths = []
+    for i, run in enumerate((a, b)):
+        p = tmp_path / f"m{i}.jsonl"
+        p.write_text("".join(json.dumps({"kind": "eval", **e}) + "\n" for e in run))
+        paths.append(p)
+    out = plot_curves({"link": paths}, tmp_path / "c.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
