@@ -95,12 +95,21 @@ LINK: dict[str, tuple[str, bool, dict, dict]] = {
     "sac+demos": METHODS["sac+demos"],
     "sac+demos over the link": ("link", True, {}, {}),
 }
-# ActorConfig overrides ride in the TrainConfig overrides' "actor" entry.
+# ActorConfig and JobSpec overrides ride in the TrainConfig overrides' "actor" and "spec"
+# entries.
 LINK_ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
     "sac+demos over the link without the safety layer": (
         "link",
         True,
         {"actor": {"safety": {"enabled": False}}},
+        {},
+    ),
+    # fresher weights and data: publish every 10 updates (default 50), ship every 8
+    # transitions (default 64)
+    "sac+demos over the link with tight sync": (
+        "link",
+        True,
+        {"actor": {"batch_size": 8}, "spec": {"publish_every": 10}},
         {},
     ),
 }
@@ -116,6 +125,7 @@ def _run_link(job: dict) -> dict:
     _, _, tkw, skw = job["method"]
     tkw = dict(tkw)
     actor_over = dict(tkw.pop("actor", {}))
+    spec_over = dict(tkw.pop("spec", {}))
     safety = SafetyConfig(**actor_over.pop("safety", {}))
     common = {
         "task": "lift",
@@ -129,6 +139,7 @@ def _run_link(job: dict) -> dict:
         job=f"bench-{Path(job['dir']).name}".replace("+", "-").replace(",", ""),
         train=TrainConfig(**common, demos=[job["demos"]], sac=SACConfig(**skw), **tkw),
         actor=ActorConfig(**common, eval_at_start=True, safety=safety, **actor_over),
+        **spec_over,
     )
     t = time.time()
     result = JobRunner(spec, job["dir"], progress=False).run()
