@@ -136,7 +136,7 @@ def _run_link(job: dict) -> dict:
         "final_eval_episodes": job["episodes"],
     }
     spec = JobSpec(
-        job=f"bench-{Path(job['dir']).name}".replace("+", "-"),  # no '+' in a key
+        job=f"bench-{Path(job['dir']).name}".replace("+", "-"),  # ids of letters, digits, _ and -
         train=TrainConfig(**common, demos=[job["demos"]], sac=SACConfig(**skw), **tkw),
         actor=ActorConfig(**common, eval_at_start=True, safety=safety, **actor_over),
         **spec_over,
