@@ -4,7 +4,9 @@
   in their own processes; policy, safety layer, transitions shipped to a consumer, recorder
   on or off) beside bare ``env.step(policy(obs))`` in one process. Rounds alternate.
 - **weights swap latency**: while the actor runs, weights of the default actor are published
-  every 0.25 s; the actor reports publish -> loaded-in-the-loop latency (p50/p99).
+  every 0.25 s; the actor reports publish -> loaded-in-the-loop latency (p50/p99), pooled
+  over every swap of a row. One row loads weights only between steps, as hilserve did before
+  it loaded them while waiting for the robot.
 - **recorder**: MB/s written, and its cost to actor throughput (recorder on vs off).
 - **link capacity**: transitions/s that one sender process pushes through the router into
   the learner's intake (decode, gap accounting, replay-buffer insert), and how many were lost.
@@ -45,6 +47,9 @@ RX2 = ", zenoh's default 2 receive workers"
 CALLBACK = ", callback inboxes"
 UNPLACED = ", cpu_placement none"
 UNPINNED = ", not pinned"
+SWAP_BETWEEN = ", weights swapped between steps only"
+ACTOR = {"link+record, peer" + SWAP_BETWEEN: {"swap_while_stepping": False}}
+"""ActorConfig overrides of the rows that have some."""
 RX2_RUNTIME = "(rx: (worker_threads: 2))"
 
 
@@ -155,12 +160,14 @@ def link_loop(
     cpu_latency_us: int | None = 0,
     env: dict[str, str] | None = None,
     cpu_placement: str = "isolate",
+    actor: dict | None = None,
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``link``:
     the job's zenoh sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request
     (None: none). ``env``: environment variables for the processes (e.g.
     ``ZENOH_RUNTIME``). ``cpu_placement``: the job's (:mod:`robot_io.cpus`); placed, this
-    process (router and learner stand-in) keeps to the shared cores as a runner does."""
+    process (router and learner stand-in) keeps to the shared cores as a runner does.
+    ``actor``: :class:`ActorConfig` overrides."""
     from learners.trainer import TrainConfig
     from robot_io import cpus
     from robot_io.actor import ActorConfig
@@ -171,7 +178,7 @@ def link_loop(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     actor_cfg = ActorConfig(
         task=TASK, steps=steps, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
-        eval_every=0, final_sync_timeout_s=5,
+        eval_every=0, final_sync_timeout_s=5, **(actor or {}),
     )  # fmt: skip
     js = JobSpec(
         job=job, train=TrainConfig(task=TASK), actor=actor_cfg, link=link,
@@ -542,6 +549,7 @@ def main() -> None:
              "isolate", "bare"),
             ("link+record, peer" + CALLBACK, True, "peer", qos, {HOT_INBOX: "callback"},
              "isolate", "bare"),
+            ("link+record, peer" + SWAP_BETWEEN, True, "peer", qos, None, "isolate", "bare"),
         ]  # fmt: skip
         if qos is not None:
             variants += [
@@ -562,7 +570,9 @@ def main() -> None:
             for name, (us, cpu) in bares.items():
                 rows[name].append(bare_loop(args.steps, us, cpu))
             for name, rec, link, us, env, placement, _base in variants:
-                rep = link_loop(args.steps, rec, args.out, link, us, env, placement)
+                rep = link_loop(
+                    args.steps, rec, args.out, link, us, env, placement, ACTOR.get(name)
+                )
                 rows[name].append(rep["steps_per_s"])
                 reports[name].append(rep)
             print("round:", {k: round(v[-1], 1) for k, v in rows.items()}, flush=True)
@@ -633,6 +643,12 @@ def main() -> None:
         if swaps:
             results["swaps"] = swap_summary(swaps)
             print(swap_text(results["swaps"]))
+        by_row = {n: [sw for r in rs for sw in r.get("swaps_ms", [])] for n, rs in reports.items()}
+        by_row = {n: swap_summary(sw) for n, sw in by_row.items() if sw}
+        if len(by_row) > 1:  # rows may swap differently (SWAP_BETWEEN): each row's own
+            results["swaps_by_row"] = by_row
+            for name, summary in by_row.items():
+                print(f"{name}:\n{swap_text(summary)}")
         results["overhead"] = {"table": ov, "reports": reports, "recorder_cost": rec_cost}
     (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
 

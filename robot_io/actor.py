@@ -3,7 +3,9 @@
 Per step: swap in newer weights if any arrived (the newest version wins), act (CPU, batch 1,
 no autograd; stochastic while training, deterministic in evaluation), pass the action through
 the :class:`SafetyLayer`, command the robot, and build the transition from the observation
-the robot returns (with the action the robot says it executed). Transitions go to the learner
+the robot returns (with the action the robot says it executed). Weights that arrive while the
+actor waits for a step's observation wake the wait and are swapped in there, while the arm
+moves; the transition keeps the version that chose its action. Transitions go to the learner
 in batches whose ``first`` field numbers them, so the learner can count losses.
 
 The actor owns the episode schedule: training episodes until ``steps`` env steps, a
@@ -85,6 +87,9 @@ class ActorConfig:
     """How long the final evaluation waits for weights that cover every transition sent."""
     teleop_hold_timeout_s: float = 0.3
     """A teleop client silent this long while intervening hands control back to the policy."""
+    swap_while_stepping: bool = True
+    """Weights that arrive while the actor waits for a step's observation are loaded at
+    once, while the arm moves. False: only between steps (hilserve before 2026-12-16)."""
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
@@ -151,15 +156,20 @@ class RobotClient:
         version: int,
         timeout: float,
         refresh=None,
+        idle=None,
     ) -> Observation:
         """Command ``step`` and wait for its observation. ``refresh()`` (realtime pacing) is
         called every ``REFRESH_S`` while waiting; a newer action it returns is sent at once,
-        and the robot, holding the newest command, executes it at its next control slot."""
+        and the robot, holding the newest command, executes it at its next control slot.
+        ``idle()`` is called whenever the wait is woken without an observation: by the
+        ``REFRESH_S`` tick, or by :meth:`wake` (the actor's, when new weights arrive)."""
         self._send(episode, step, action, source, version)
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
             obs = self.obs_in.get(timeout=min(left, REFRESH_S) if refresh else left)
             if obs is None:
+                if idle is not None:
+                    idle()
                 if refresh is not None and (newer := refresh()) is not None:
                     self._send(episode, step, newer[0], newer[1], version)
                     self.counters["refreshed_cmds"] += 1
@@ -171,6 +181,11 @@ class RobotClient:
             self.counters["stale_obs"] += 1
         raise RobotUnavailable(f"robot {self.index}: no observation for step {step}")
 
+    def wake(self) -> None:
+        """End the current (or next) wait in :meth:`step` for a call of its ``idle`` (safe
+        from a zenoh callback)."""
+        self.obs_in.wake()
+
     def close(self) -> None:
         self.obs_in.close()
         self.cmd_pub.undeclare()
@@ -179,8 +194,10 @@ class RobotClient:
 class PolicySlot:
     """Keeps only the newest :class:`PolicyWeights` that arrived (decoded in the callback)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, counters: Counter):
+    def __init__(self, session: zenoh.Session, keys: Keys, counters: Counter, on_arrival=None):
         self.counters = counters
+        self.on_arrival = on_arrival
+        """Called (in zenoh's callback thread, without the lock) when newer weights arrive."""
         self._lock = threading.Lock()
         self._latest: PolicyWeights | None = None
         self._arrived = 0.0
@@ -201,10 +218,13 @@ class PolicySlot:
         if msg is None:
             return
         with self._lock:
-            if self._latest is None or msg.version > self._latest.version:
+            newer = self._latest is None or msg.version > self._latest.version
+            if newer:
                 self._latest, self._arrived = msg, time.time()
             else:
                 self.counters["policy_superseded"] += 1
+        if newer and self.on_arrival is not None:
+            self.on_arrival()
 
     def take(self, newer_than: int) -> PolicyWeights | None:
         got = self.take_timed(newer_than)
@@ -269,7 +289,10 @@ class Actor:
             session, keys, self.robot.index, self.spec.action_dim, self.counters,
             hold_timeout_s=cfg.teleop_hold_timeout_s,
         )  # fmt: skip
-        self.slot = PolicySlot(session, keys, self.counters)
+        # weights that arrive while a step is under way wake its wait and are swapped in
+        # there, while the arm moves, instead of after the step
+        wake = self.robot.wake if cfg.swap_while_stepping else None
+        self.slot = PolicySlot(session, keys, self.counters, on_arrival=wake)
         self.tr_pub = session.declare_publisher(
             keys.transitions, congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -281,7 +304,7 @@ class Actor:
         self._module: nn.Module | None = None
         self.version = 0
         # publish -> in use, and publish -> arrived here (decoded); the rest is the wait for
-        # the loop's next step (or the end of a reset or an evaluation)
+        # the actor's thread: the end of an action's computation, a reset or an evaluation
         self.swap_latencies: list[float] = []
         self.swap_delivery: list[float] = []
         self.rng = np.random.default_rng(cfg.seed + 7919 * index)
@@ -382,9 +405,11 @@ class Actor:
                 source = "policy" if train else "eval"
             t = time.perf_counter()
             refresh = self._teleop_refresh(episode, o, action) if self.realtime and train else None
+            version = self.version  # the step's wait may swap in newer weights
             nxt = self.robot.step(
-                episode, o.step + 1, action, source, self.version, cfg.step_timeout_s, refresh
-            )
+                episode, o.step + 1, action, source, version, cfg.step_timeout_s, refresh,
+                idle=self.maybe_swap if train and cfg.swap_while_stepping else None,
+            )  # fmt: skip
             self.counters["robot_wait_us"] += int((time.perf_counter() - t) * 1e6)
             reward, terminated, truncated = nxt.reward, nxt.terminated, nxt.truncated
             if label == "success":  # the human's label wins over the task's flag
@@ -404,7 +429,7 @@ class Actor:
                         terminated,
                         truncated,
                         human is not None,
-                        self.version,
+                        version,
                         episode,
                         nxt.step,
                     )

@@ -343,3 +343,63 @@ def test_the_policy_slot_keeps_the_newest_weights_and_when_they_arrived(router):
         slot.close()
         reader.close()
         writer.close()
+
+
+@pytest.mark.parametrize("kind", ["channel", "callback"])
+def test_weights_that_arrive_during_a_slow_step_are_swapped_in_before_it_ends(
+    router, monkeypatch, kind
+):
+    """A robot that takes 0.8 s over a step, and weights published 0.2 s into it: the
+    slot's arrival wakes the step's wait, ``idle`` takes the weights then, and the step
+    still returns its observation (for either kind of inbox on the hot key)."""
+    from collections import Counter
+
+    from robot_io.actor import PolicySlot
+    from robot_io.messages import ActionCommand, Observation, PolicyWeights, decode, encode
+
+    monkeypatch.setenv("HILSERVE_HOT_INBOX", kind)
+    endpoint, _ = router
+    keys = Keys("t")
+    robot = open_session(endpoint)
+    session, rc = client(endpoint, Counter())
+    slot = PolicySlot(session, keys, rc.counters, on_arrival=rc.wake)
+    obs_pub = robot.declare_publisher(keys.obs(0))
+    cmds = []
+
+    def on_cmd(sample):  # no zenoh call in here: the stalled robot runs in its own thread
+        cmds.append((decode(ActionCommand, sample.payload.to_bytes()), time.monotonic()))
+
+    def stalled_robot():
+        while not cmds:
+            time.sleep(0.005)
+        cmd, _ = cmds[0]
+        time.sleep(0.2)
+        robot.put(keys.policy, encode(PolicyWeights(seq=1, version=7, config={}, data=b"w")))
+        time.sleep(0.6)
+        obs_pub.put(encode(Observation(episode=cmd.episode, step=cmd.step, obs=[0.5])))
+
+    sub = robot.declare_subscriber(keys.cmd(0), on_cmd)
+    taken = []
+
+    def idle():
+        if (got := slot.take_timed(0)) is not None and not taken:
+            taken.append((got[0].version, time.monotonic()))
+
+    try:
+        time.sleep(0.5)
+        th = threading.Thread(target=stalled_robot, daemon=True)
+        th.start()
+        obs = rc.step(3, 1, np.zeros(7), "policy", 0, timeout=10.0, idle=idle)
+        returned = time.monotonic()
+        th.join(5)
+        assert (obs.episode, obs.step, obs.obs) == (3, 1, [0.5])
+        assert taken and taken[0][0] == 7
+        sent = cmds[0][1]
+        assert taken[0][1] - sent < 0.6  # taken while the robot was still stalled
+        assert returned - taken[0][1] > 0.2  # ... well before the observation came
+    finally:
+        sub.undeclare()
+        slot.close()
+        rc.close()
+        session.close()
+        robot.close()

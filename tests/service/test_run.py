@@ -19,7 +19,7 @@ from learners.trainer import TrainConfig
 from robot_io import cpus
 from robot_io.actor import ActorConfig
 from robot_io.link import Keys, open_session
-from robot_io.messages import DecodeError, TransitionBatch, decode
+from robot_io.messages import ActionCommand, DecodeError, TransitionBatch, decode
 from service.runner import JobRunner, JobSpec
 
 
@@ -111,6 +111,7 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
     topics: Counter = Counter()
     schemas = {}
     logged = 0
+    versions, commanded = {}, {}  # (episode, step) -> policy version
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -120,8 +121,20 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
             schemas[rel] = (schema.name, schema.encoding) if schema else None
             if rel == "transitions":
                 with contextlib.suppress(DecodeError):
-                    logged += decode(TransitionBatch, message.data).n
+                    batch = decode(TransitionBatch, message.data)
+                    logged += batch.n
+                    for key in zip(batch.episode, batch.step, batch.policy_version, strict=True):
+                        versions[key[:2]] = key[2]
+            elif rel == "robot/0/cmd":
+                with contextlib.suppress(DecodeError):
+                    cmd = decode(ActionCommand, message.data)
+                    commanded[cmd.episode, cmd.step] = cmd.policy_version
     assert logged == steps
+    # each transition names the weights that chose its action (not newer ones swapped in
+    # while the robot stepped)
+    assert len(versions) == steps
+    assert all(commanded[k] == v for k, v in versions.items())
+    assert len(set(versions.values())) > 1
     assert meta["hilserve"]["job"] == "e2e"
     assert json.loads(meta["hilserve"]["job_spec"])["train"]["task"] == "lift"
     assert schemas["robot/0/obs"] == ("hilserve.Observation", "jsonschema")
