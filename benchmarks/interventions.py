@@ -21,24 +21,14 @@ MODES = ("none", "scripted")
 
 
 def job_spec(mode: str, seed: int, demos: str, args) -> object:
-    from learners.trainer import TrainConfig
-    from robot_io.actor import ActorConfig
-    from service.runner import JobSpec
+    from service.runner import build_spec
 
-    ev = {"eval_every": args.eval_every, "eval_episodes": args.episodes}
-    train = TrainConfig(
-        task="lift", demos=[demos], steps=args.steps, seed=seed,
-        final_eval_episodes=args.episodes, **ev,
+    return build_spec(
+        f"iv-{mode}-s{seed}", task="lift", steps=args.steps, seed=seed,
+        eval_every=args.eval_every, eval_episodes=args.episodes,
+        final_eval_episodes=args.episodes, demos=[demos],
+        overrides={"human": json.loads(args.human)}, interventions=mode,
     )  # fmt: skip
-    actor = ActorConfig(
-        task="lift", steps=args.steps, seed=seed, final_eval_episodes=args.episodes, **ev
-    )
-    from robot_io.human import HumanConfig
-
-    human = HumanConfig(**json.loads(args.human))
-    return JobSpec(
-        job=f"iv-{mode}-s{seed}", train=train, actor=actor, interventions=mode, human=human
-    )
 
 
 def run_one(mode: str, seed: int, demos: str, out: Path, args) -> dict:

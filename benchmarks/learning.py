@@ -116,31 +116,17 @@ LINK_ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
 
 
 def _run_link(job: dict) -> dict:
-    from learners.sac import SACConfig
-    from learners.trainer import TrainConfig
-    from robot_io.actor import ActorConfig
-    from robot_io.safety import SafetyConfig
-    from service.runner import JobRunner, JobSpec
+    from service.runner import JobRunner, build_spec
 
     _, _, tkw, skw = job["method"]
-    tkw = dict(tkw)
-    actor_over = dict(tkw.pop("actor", {}))
-    spec_over = dict(tkw.pop("spec", {}))
-    safety = SafetyConfig(**actor_over.pop("safety", {}))
-    common = {
-        "task": "lift",
-        "steps": job["steps"],
-        "seed": job["seed"],
-        "eval_every": job["eval_every"],
-        "eval_episodes": job["episodes"],
-        "final_eval_episodes": job["episodes"],
-    }
-    spec = JobSpec(
-        job=f"bench-{Path(job['dir']).name}".replace("+", "-"),  # ids of letters, digits, _ and -
-        train=TrainConfig(**common, demos=[job["demos"]], sac=SACConfig(**skw), **tkw),
-        actor=ActorConfig(**common, eval_at_start=True, safety=safety, **actor_over),
-        **spec_over,
-    )
+    over = dict(tkw)  # TrainConfig keys, "actor", and JobSpec keys in "spec"
+    over |= over.pop("spec", {})
+    spec = build_spec(
+        f"bench-{Path(job['dir']).name}".replace("+", "-"),  # ids of letters, digits, _ and -
+        task="lift", steps=job["steps"], seed=job["seed"], eval_every=job["eval_every"],
+        eval_episodes=job["episodes"], final_eval_episodes=job["episodes"],
+        demos=[job["demos"]], overrides={**over, "sac": skw},
+    )  # fmt: skip
     t = time.time()
     result = JobRunner(spec, job["dir"], progress=False).run()
     if not result.ok:

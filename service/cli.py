@@ -173,14 +173,17 @@ def train(
         _fail(f"--algo must be sac or bc, got {algo!r}")
     if algo == "bc" and not demos:
         _fail("--algo bc needs --demos")
-    overrides = json.loads(config.read_text()) if config else {}
-    sac_cfg = SACConfig.from_dict({"utd_ratio": utd, **overrides.pop("sac", {})})
-    bc_cfg = BCConfig(**{"steps": steps, **overrides.pop("bc", {})})
-    cfg = TrainConfig(
-        task=task, algo=algo, demos=[str(d) for d in demos or []], steps=steps, seed=seed,
-        reward=reward, eval_every=eval_every, eval_episodes=eval_episodes,
-        final_eval_episodes=final_eval_episodes, sac=sac_cfg, bc=bc_cfg, **overrides,
-    )  # fmt: skip
+    overrides = _read_config(config) if config else {}
+    try:
+        sac_cfg = SACConfig.from_dict({"utd_ratio": utd, **overrides.pop("sac", {})})
+        bc_cfg = BCConfig(**{"steps": steps, **overrides.pop("bc", {})})
+        cfg = TrainConfig(
+            task=task, algo=algo, demos=[str(d) for d in demos or []], steps=steps, seed=seed,
+            reward=reward, eval_every=eval_every, eval_episodes=eval_episodes,
+            final_eval_episodes=final_eval_episodes, sac=sac_cfg, bc=bc_cfg, **overrides,
+        )  # fmt: skip
+    except (TypeError, ValueError) as e:
+        _fail(f"--config: {e}")
     try:
         summary = run_train(cfg, out)
     except DatasetMismatchError as e:
@@ -396,9 +399,10 @@ def run(
     config: Annotated[
         Path | None,
         typer.Option(
-            help='JSON overrides: TrainConfig keys, "sac": {...}, "actor": {...}, "human": {...}, '
-            '"link" (client or peer), "cpu_latency_us" (int or null), "cpu_placement" '
-            "(auto, isolate or none)."
+            help='JSON overrides, which win over the options: TrainConfig keys, "sac": {...}, '
+            '"actor": {...} (with "safety": {...}), "human": {...}, and JobSpec keys such as '
+            '"publish_every", "link" (client or peer), "cpu_latency_us" (int or null) and '
+            '"cpu_placement" (auto, isolate or none). An unknown key is refused by name.'
         ),
     ] = None,
     resume: Annotated[
@@ -406,12 +410,7 @@ def run(
     ] = False,
 ) -> None:
     """Run a whole job on this machine: router + robot, actor, learner, recorder processes."""
-    from learners.sac import SACConfig
-    from learners.trainer import TrainConfig
-    from robot_io.actor import ActorConfig
-    from robot_io.human import HumanConfig
-    from robot_io.safety import SafetyConfig
-    from service.runner import JobSpec, new_job_id
+    from service.runner import JobSpec, build_spec, new_job_id
 
     _check_task(task)
     _check_pacing(pacing)
@@ -428,31 +427,29 @@ def run(
         return
     if (out / "checkpoints").exists() or (out / "job.json").exists():
         _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    overrides = json.loads(config.read_text()) if config else {}
-    actor_over = overrides.pop("actor", {})
-    human_cfg = HumanConfig(**overrides.pop("human", {}))
-    extra_keys = ("publish_every", "flush_every_s", "link", "cpu_latency_us", "cpu_placement")
-    extra = {k: overrides.pop(k) for k in extra_keys if k in overrides}
-    train_cfg = TrainConfig(
-        task=task, demos=[str(d) for d in demos or []], steps=steps, seed=seed, reward=reward,
-        eval_every=eval_every, eval_episodes=eval_episodes,
-        final_eval_episodes=final_eval_episodes,
-        sac=SACConfig.from_dict(overrides.pop("sac", {})), **overrides,
-    )  # fmt: skip
-    safety = SafetyConfig(**actor_over.pop("safety", {}))
-    actor_cfg = ActorConfig(
-        task=task, steps=steps, seed=seed, eval_every=eval_every, eval_episodes=eval_episodes,
-        final_eval_episodes=final_eval_episodes, eval_at_start=eval_episodes > 0,
-        safety=safety, **actor_over,
-    )  # fmt: skip
+    overrides = _read_config(config) if config else {}
     try:
-        spec = JobSpec(
-            job=job or new_job_id(), train=train_cfg, actor=actor_cfg, pacing=pacing,
-            interventions=interventions, human=human_cfg, **extra,
+        spec = build_spec(
+            job or new_job_id(), task=task, steps=steps, seed=seed, eval_every=eval_every,
+            eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
+            demos=[str(d) for d in demos or []], overrides={"reward": reward, **overrides},
+            pacing=pacing, interventions=interventions,
         )  # fmt: skip
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         _fail(f"--config: {e}")
     _run_job(spec, out, port)
+
+
+def _read_config(path: Path) -> dict:
+    try:
+        d = json.loads(path.read_text())
+    except OSError as e:
+        _fail(f"--config {path}: {e.strerror}")
+    except json.JSONDecodeError as e:
+        _fail(f"--config {path}: not JSON ({e})")
+    if not isinstance(d, dict):
+        _fail(f"--config {path}: a JSON object of overrides is expected, not {type(d).__name__}")
+    return d
 
 
 def _run_job(spec, out: Path, port: int | None) -> None:

@@ -22,9 +22,11 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from learners.bc import BCConfig
+from learners.sac import SACConfig
 from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
 from robot_io import cpus
 from robot_io.actor import ActorConfig
@@ -72,6 +74,12 @@ class JobSpec:
     placed."""
 
     def __post_init__(self) -> None:
+        if self.pacing not in ("lockstep", "realtime"):
+            raise ValueError(f"pacing must be lockstep or realtime, not {self.pacing!r}")
+        if self.interventions not in ("none", "scripted"):
+            raise ValueError(f"interventions must be none or scripted, not {self.interventions!r}")
+        if self.num_actors < 1:
+            raise ValueError(f"num_actors must be >= 1, not {self.num_actors}")
         if self.link not in ("client", "peer"):
             raise ValueError(f"link must be client or peer, not {self.link!r}")
         if self.cpu_latency_us is not None and self.cpu_latency_us < 0:
@@ -117,6 +125,64 @@ class JobSpec:
 
 def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+SPEC_KEYS = tuple(f.name for f in fields(JobSpec) if f.name not in ("job", "train", "actor"))
+"""The :class:`JobSpec` fields that an override dict may set beside the configs."""
+
+
+def build_spec(
+    job: str,
+    *,
+    task: str,
+    steps: int,
+    seed: int,
+    eval_every: int,
+    eval_episodes: int,
+    final_eval_episodes: int,
+    demos: list[str] | tuple[str, ...] = (),
+    overrides: dict | None = None,
+    **spec_kw,
+) -> JobSpec:
+    """A job whose learner and actor share what both need to agree on: the task, the
+    env-step budget, the seed and the evaluation schedule (the actor evaluates at the start
+    whenever it evaluates at all).
+
+    ``overrides`` has the form of ``hilserve run --config``: :class:`TrainConfig` keys at
+    the top, ``"sac"`` (:class:`SACConfig` keys), ``"actor"`` (:class:`ActorConfig` keys,
+    ``"safety"`` among them), ``"human"`` and the other :data:`SPEC_KEYS`. ``spec_kw`` sets
+    JobSpec fields too (``pacing``, ``interventions``, ...) and loses to ``overrides``.
+    An unknown key, or one of the shared settings among the overrides, raises ValueError
+    naming it."""
+    over = dict(overrides or {})
+    actor_over = dict(over.pop("actor", {}))
+    extra = {**spec_kw, **{k: over.pop(k) for k in SPEC_KEYS if k in over}}
+    if isinstance(extra.get("human"), dict):
+        extra["human"] = HumanConfig(**_known(HumanConfig, extra["human"], "human."))
+    common = {
+        "task": task, "steps": steps, "seed": seed, "eval_every": eval_every,
+        "eval_episodes": eval_episodes, "final_eval_episodes": final_eval_episodes,
+    }  # fmt: skip
+    for where, d in (("", over), ("actor.", actor_over)):
+        for k in common.keys() & d.keys():
+            raise ValueError(f"{where + k!r} cannot be overridden: learner and actor share it")
+    _known(SACConfig, over.get("sac", {}), "sac.")
+    _known(BCConfig, over.get("bc", {}), "bc.")
+    train = TrainConfig.from_dict(_known(TrainConfig, {**common, "demos": list(demos), **over}))
+    safety = SafetyConfig(**_known(SafetyConfig, actor_over.pop("safety", {}), "actor.safety."))
+    actor_kw = {**common, "eval_at_start": eval_episodes > 0, **actor_over, "safety": safety}
+    actor = ActorConfig(**_known(ActorConfig, actor_kw, "actor."))
+    return JobSpec(job=job, train=train, actor=actor, **extra)
+
+
+def _known(cls, values: dict, where: str = "") -> dict:
+    """``values``, once each of its keys is a field of ``cls`` (a ValueError names one that
+    is not, as ``where`` + key)."""
+    names = {f.name for f in fields(cls)}
+    for k in values:
+        if k not in names:
+            raise ValueError(f"unknown key {where + k!r} (known: {', '.join(sorted(names))})")
+    return values
 
 
 def placement(spec: JobSpec, connect: str) -> Placement | None:

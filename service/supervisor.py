@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from robot_io.link import open_router
-from service.runner import JobRunner, JobSpec
+from service.runner import JobRunner, JobSpec, build_spec
 from service.settings import Settings
 from service.store import JobState, Store
 
@@ -28,33 +28,17 @@ def spec_to_runner(
     job_id: str, spec: dict, dataset_paths: list[str], warm_logs: list[str] | None = None
 ) -> JobSpec:
     """The REST job spec (``JobSpecIn`` as a dict) as the runner's :class:`JobSpec`."""
-    from learners.sac import SACConfig
-    from learners.trainer import TrainConfig
-    from robot_io.actor import ActorConfig
-
-    ev = spec["eval"]
-    learner = spec["learner"]
-    train = TrainConfig(
-        task=spec["task"], demos=dataset_paths, warm_start=warm_logs or [],
-        steps=spec["steps"], seed=spec["seed"],
-        reward=spec["reward"], eval_every=ev["every"], eval_episodes=ev["episodes"],
-        final_eval_episodes=ev["final_episodes"], sac=SACConfig.from_dict(learner["sac"]),
-        **learner["train"],
+    ev, learner = spec["eval"], spec["learner"]
+    over = {**learner["train"], "sac": learner["sac"], "warm_start": warm_logs or []}
+    over["reward"] = spec["reward"]
+    over |= {k: spec[k] for k in ("human", "camera_hz", "link", "cpu_latency_us",
+                                  "cpu_placement") if k in spec}  # fmt: skip
+    return build_spec(
+        job_id, task=spec["task"], steps=spec["steps"], seed=spec["seed"],
+        eval_every=ev["every"], eval_episodes=ev["episodes"],
+        final_eval_episodes=ev["final_episodes"], demos=dataset_paths, overrides=over,
+        pacing=spec["pacing"], num_actors=spec["num_actors"], interventions=spec["interventions"],
     )  # fmt: skip
-    actor = ActorConfig(
-        task=spec["task"], steps=spec["steps"], seed=spec["seed"], eval_every=ev["every"],
-        eval_episodes=ev["episodes"], final_eval_episodes=ev["final_episodes"],
-        eval_at_start=ev["episodes"] > 0,
-    )  # fmt: skip
-    from robot_io.human import HumanConfig
-
-    return JobSpec(job=job_id, train=train, actor=actor, pacing=spec["pacing"],
-                   num_actors=spec["num_actors"], interventions=spec["interventions"],
-                   human=HumanConfig(**spec.get("human", {})),
-                   camera_hz=spec.get("camera_hz", 0.0),
-                   link=spec.get("link", "peer"),
-                   cpu_latency_us=spec.get("cpu_latency_us", 0),
-                   cpu_placement=spec.get("cpu_placement", "auto"))  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:

@@ -93,3 +93,48 @@ def test_tasks_lists_the_registry():
     for name in ("lift", "stack", "pick_place_can"):
         assert name in out
     assert shutil.which(HILSERVE)
+
+
+def test_run_refuses_an_unknown_config_key_by_name(recorded, tmp_path):
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({"actor": {"batchsize": 8}}))
+    p = _run(
+        "run", "--demos", str(recorded), "--steps", "10", "--out", str(tmp_path / "r"),
+        "--config", str(cfg), check=False,
+    )  # fmt: skip
+    assert p.returncode == 2
+    assert "unknown key 'actor.batchsize'" in " ".join(p.stdout.split())
+    assert not (tmp_path / "r" / "job.json").exists()  # refused before anything started
+
+
+def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path):
+    """``hilserve run``: the four processes over zenoh, with --config reaching each config
+    (learner, actor and its safety layer, job) and the run dir holding the job's outputs."""
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(
+        json.dumps(
+            {
+                "sac": {"hidden": [32, 32], "batch_size": 32},
+                "pretrain_steps": 10,
+                "learning_starts": 32,
+                "actor_warmup_steps": 32,
+                "actor": {"batch_size": 8, "safety": {"max_action": 0.5}},
+                "publish_every": 10,
+            }
+        )
+    )
+    run = tmp_path / "run"
+    p = _run(
+        "run", "--demos", str(recorded), "--steps", "120", "--out", str(run), "--seed", "3",
+        "--eval-every", "0", "--eval-episodes", "0", "--final-eval-episodes", "1",
+        "--config", str(cfg),
+    )  # fmt: skip
+    assert "ok" in p.stdout
+    spec = json.loads((run / "job.json").read_text())
+    assert spec["train"]["sac"]["hidden"] == [32, 32] and spec["train"]["seed"] == 3
+    assert spec["actor"]["batch_size"] == 8 and spec["actor"]["seed"] == 3
+    assert spec["actor"]["safety"]["max_action"] == 0.5 and not spec["actor"]["eval_at_start"]
+    assert spec["publish_every"] == 10
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["lost_transitions"] == 0 and summary["final_eval"]["episodes"] == 1
+    assert list((run / "logs").glob("*.mcap")) and (run / "checkpoints").exists()
