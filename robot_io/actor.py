@@ -4,8 +4,8 @@ Per step: swap in newer weights if any arrived (the newest version wins), act (C
 no autograd; stochastic while training, deterministic in evaluation), pass the action through
 the :class:`SafetyLayer`, command the robot, and build the transition from the observation
 the robot returns (with the action the robot says it executed). Weights that arrive while the
-actor waits for a step's observation wake the wait and are swapped in there, while the arm
-moves; the transition keeps the version that chose its action. Transitions go to the learner
+actor waits for a step's observation or a reset's reply wake the wait and are swapped in
+there, while the arm moves; the transition keeps the version that chose its action. Transitions go to the learner
 in batches whose ``first`` field numbers them, so the learner can count losses.
 
 The actor owns the episode schedule: training episodes until ``steps`` env steps, a
@@ -16,6 +16,7 @@ boundary) on the same fixed seeds as :func:`learners.trainer.evaluate`, and a fi
 
 from __future__ import annotations
 
+import queue
 import sys
 import threading
 import time
@@ -88,8 +89,9 @@ class ActorConfig:
     teleop_hold_timeout_s: float = 0.3
     """A teleop client silent this long while intervening hands control back to the policy."""
     swap_while_stepping: bool = True
-    """Weights that arrive while the actor waits for a step's observation are loaded at
-    once, while the arm moves. False: only between steps (hilserve before 2026-12-16)."""
+    """Weights that arrive while the actor waits for a step's observation (or a reset's
+    reply) are loaded at once, while the arm moves. False: only between steps (hilserve
+    before 2026-12-16)."""
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
@@ -114,15 +116,16 @@ class RobotClient:
             keys.cmd(index), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._seq = 0
+        self._replies: queue.SimpleQueue | None = None  # a reset's, while it waits for them
 
-    def reset(self, episode: int, seed: int, timeout: float) -> Observation:
+    def reset(self, episode: int, seed: int, timeout: float, idle=None) -> Observation:
+        """Ask the robot to reset (a query) and wait for its first observation. ``idle()``
+        is called whenever :meth:`wake` is called while no reply has come."""
         self._seq += 1
         req = ResetRequest(seq=self._seq, robot=self.index, episode=episode, seed=seed)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for reply in self.session.get(
-                self.keys.reset(self.index), payload=encode(req), timeout=min(timeout, 5.0)
-            ):
+            for reply in self._query(encode(req), min(timeout, 5.0), idle):
                 if reply.ok is None:
                     raise RobotUnavailable(f"reset refused: {reply.err.payload.to_string()}")
                 obs, _ = decode_counted(Observation, reply.ok.payload.to_bytes(), self.counters)
@@ -133,6 +136,36 @@ class RobotClient:
                     return obs
             self.counters["reset_retries"] += 1
         raise RobotUnavailable(f"robot {self.index}: no reply to reset within {timeout:.0f} s")
+
+    def _query(self, payload: bytes, timeout: float, idle):
+        """The reset query's replies as they come, until zenoh ends the query. They arrive
+        in a queue (put by zenoh's callback, no zenoh call in it), which :meth:`wake` can
+        end a wait in."""
+        done = object()
+        replies: queue.SimpleQueue = queue.SimpleQueue()
+        self._replies = replies
+        try:
+            self.session.get(
+                self.keys.reset(self.index),
+                zenoh.handlers.Callback(replies.put, lambda: replies.put(done)),
+                payload=payload,
+                timeout=timeout,
+            )
+            end = time.monotonic() + timeout + 5.0  # zenoh ends it at ``timeout``
+            while (left := end - time.monotonic()) > 0:
+                try:
+                    reply = replies.get(timeout=left)
+                except queue.Empty:
+                    return
+                if reply is done:
+                    return
+                if reply is None:  # woken
+                    if idle is not None:
+                        idle()
+                    continue
+                yield reply
+        finally:
+            self._replies = None
 
     def _send(self, episode, step, action, source, version) -> None:
         self._seq += 1
@@ -182,9 +215,11 @@ class RobotClient:
         raise RobotUnavailable(f"robot {self.index}: no observation for step {step}")
 
     def wake(self) -> None:
-        """End the current (or next) wait in :meth:`step` for a call of its ``idle`` (safe
-        from a zenoh callback)."""
+        """End the current (or next) wait in :meth:`step`, or the current one in
+        :meth:`reset`, for a call of its ``idle`` (safe from a zenoh callback)."""
         self.obs_in.wake()
+        if (replies := self._replies) is not None:
+            replies.put(None)
 
     def close(self) -> None:
         self.obs_in.close()
@@ -383,7 +418,8 @@ class Actor:
         episode labels override the task's success flag and end the episode."""
         cfg = self.cfg
         t0 = time.time()
-        o = self.robot.reset(episode, seed, cfg.step_timeout_s)
+        swap = self.maybe_swap if train and cfg.swap_while_stepping else None
+        o = self.robot.reset(episode, seed, cfg.step_timeout_s, idle=swap)
         ret, steps = 0.0, 0
         interventions, takeovers0 = 0, self.counters["teleop.takeovers"]
         label: str | None = None
@@ -408,7 +444,7 @@ class Actor:
             version = self.version  # the step's wait may swap in newer weights
             nxt = self.robot.step(
                 episode, o.step + 1, action, source, version, cfg.step_timeout_s, refresh,
-                idle=self.maybe_swap if train and cfg.swap_while_stepping else None,
+                idle=swap,
             )  # fmt: skip
             self.counters["robot_wait_us"] += int((time.perf_counter() - t) * 1e6)
             reward, terminated, truncated = nxt.reward, nxt.terminated, nxt.truncated

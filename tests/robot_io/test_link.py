@@ -403,3 +403,55 @@ def test_weights_that_arrive_during_a_slow_step_are_swapped_in_before_it_ends(
         rc.close()
         session.close()
         robot.close()
+
+
+def test_weights_that_arrive_during_a_slow_reset_are_swapped_in_before_it_ends(router):
+    """A robot that takes 0.8 s to answer a reset, and weights published 0.2 s into it: the
+    slot's arrival wakes the reset's wait for its reply, ``idle`` takes the weights then,
+    and the reset still returns the robot's first observation."""
+    from collections import Counter
+
+    from robot_io.actor import PolicySlot
+    from robot_io.messages import Observation, PolicyWeights, ResetRequest, decode, encode
+
+    endpoint, _ = router
+    keys = Keys("t")
+    robot = open_session(endpoint)
+    session, rc = client(endpoint, Counter())
+    slot = PolicySlot(session, keys, rc.counters, on_arrival=rc.wake)
+    queryable = robot.declare_queryable(keys.reset(0))  # a channel: no zenoh call in a callback
+    asked = []
+
+    def slow_robot():
+        query = queryable.recv()
+        asked.append(time.monotonic())
+        req = decode(ResetRequest, query.payload.to_bytes())
+        time.sleep(0.2)
+        robot.put(keys.policy, encode(PolicyWeights(seq=1, version=5, config={}, data=b"w")))
+        time.sleep(0.6)
+        query.reply(keys.reset(0), encode(Observation(episode=req.episode, step=0, obs=[0.25])))
+
+    taken = []
+
+    def idle():
+        if (got := slot.take_timed(0)) is not None and not taken:
+            taken.append((got[0].version, time.monotonic()))
+
+    try:
+        time.sleep(0.5)
+        th = threading.Thread(target=slow_robot, daemon=True)
+        th.start()
+        obs = rc.reset(4, 123, timeout=10.0, idle=idle)
+        returned = time.monotonic()
+        th.join(5)
+        assert (obs.episode, obs.step, obs.obs) == (4, 0, [0.25])
+        assert taken and taken[0][0] == 5
+        assert taken[0][1] - asked[0] < 0.6  # taken while the robot was still resetting
+        assert returned - taken[0][1] > 0.2
+        assert rc._replies is None  # the reset's queue is gone with it
+    finally:
+        queryable.undeclare()
+        slot.close()
+        rc.close()
+        session.close()
+        robot.close()
