@@ -5,8 +5,9 @@ no autograd; stochastic while training, deterministic in evaluation), pass the a
 the :class:`SafetyLayer`, command the robot, and build the transition from the observation
 the robot returns (with the action the robot says it executed). Weights that arrive while the
 actor waits for a step's observation or a reset's reply wake the wait and are swapped in
-there, while the arm moves; the transition keeps the version that chose its action. Transitions go to the learner
-in batches whose ``first`` field numbers them, so the learner can count losses.
+there, while the arm moves; the transition keeps the version that chose its action.
+Transitions go to the learner in batches whose ``first`` field numbers them, so the learner
+can count losses.
 
 The actor owns the episode schedule: training episodes until ``steps`` env steps, a
 deterministic evaluation of ``eval_episodes`` every ``eval_every`` steps (at the next episode

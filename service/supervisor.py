@@ -29,8 +29,8 @@ def spec_to_runner(
 ) -> JobSpec:
     """The REST job spec (``JobSpecIn`` as a dict) as the runner's :class:`JobSpec`."""
     ev, learner = spec["eval"], spec["learner"]
-    over = {**learner["train"], "sac": learner["sac"], "warm_start": warm_logs or []}
-    over["reward"] = spec["reward"]
+    over = {**learner["train"], "sac": learner["sac"], "warm_start": warm_logs or [],
+            "reward": spec["reward"]}  # fmt: skip
     over |= {k: spec[k] for k in ("human", "camera_hz", "link", "cpu_latency_us",
                                   "cpu_placement") if k in spec}  # fmt: skip
     return build_spec(

@@ -345,6 +345,18 @@ def test_the_policy_slot_keeps_the_newest_weights_and_when_they_arrived(router):
         writer.close()
 
 
+def _first_take(slot):
+    """An ``idle`` for a wait that takes the slot's first weights, and the list that gets
+    their (version, time taken)."""
+    taken = []
+
+    def idle():
+        if (got := slot.take_timed(0)) is not None and not taken:
+            taken.append((got[0].version, time.monotonic()))
+
+    return taken, idle
+
+
 @pytest.mark.parametrize("kind", ["channel", "callback"])
 def test_weights_that_arrive_during_a_slow_step_are_swapped_in_before_it_ends(
     router, monkeypatch, kind
@@ -379,11 +391,7 @@ def test_weights_that_arrive_during_a_slow_step_are_swapped_in_before_it_ends(
         obs_pub.put(encode(Observation(episode=cmd.episode, step=cmd.step, obs=[0.5])))
 
     sub = robot.declare_subscriber(keys.cmd(0), on_cmd)
-    taken = []
-
-    def idle():
-        if (got := slot.take_timed(0)) is not None and not taken:
-            taken.append((got[0].version, time.monotonic()))
+    taken, idle = _first_take(slot)
 
     try:
         time.sleep(0.5)
@@ -431,11 +439,7 @@ def test_weights_that_arrive_during_a_slow_reset_are_swapped_in_before_it_ends(r
         time.sleep(0.6)
         query.reply(keys.reset(0), encode(Observation(episode=req.episode, step=0, obs=[0.25])))
 
-    taken = []
-
-    def idle():
-        if (got := slot.take_timed(0)) is not None and not taken:
-            taken.append((got[0].version, time.monotonic()))
+    taken, idle = _first_take(slot)
 
     try:
         time.sleep(0.5)
