@@ -167,6 +167,7 @@ def train(
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
     from learners.trainer import train as run_train
+    from service.runner import known_keys
 
     _check_task(task)
     if algo not in ("sac", "bc"):
@@ -175,13 +176,13 @@ def train(
         _fail("--algo bc needs --demos")
     overrides = _read_config(config) if config else {}
     try:
-        sac_cfg = SACConfig.from_dict({"utd_ratio": utd, **overrides.pop("sac", {})})
-        bc_cfg = BCConfig(**{"steps": steps, **overrides.pop("bc", {})})
-        cfg = TrainConfig(
-            task=task, algo=algo, demos=[str(d) for d in demos or []], steps=steps, seed=seed,
-            reward=reward, eval_every=eval_every, eval_episodes=eval_episodes,
-            final_eval_episodes=final_eval_episodes, sac=sac_cfg, bc=bc_cfg, **overrides,
-        )  # fmt: skip
+        sac = known_keys(SACConfig, {"utd_ratio": utd, **overrides.pop("sac", {})}, "sac.")
+        bc = known_keys(BCConfig, {"steps": steps, **overrides.pop("bc", {})}, "bc.")
+        cfg = TrainConfig.from_dict(known_keys(TrainConfig, {
+            "task": task, "algo": algo, "demos": [str(d) for d in demos or []], "steps": steps,
+            "seed": seed, "reward": reward, "eval_every": eval_every, "eval_episodes": eval_episodes,
+            "final_eval_episodes": final_eval_episodes, **overrides, "sac": sac, "bc": bc,
+        }))  # fmt: skip
     except (TypeError, ValueError) as e:
         _fail(f"--config: {e}")
     try:

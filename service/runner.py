@@ -158,7 +158,7 @@ def build_spec(
     actor_over = dict(over.pop("actor", {}))
     extra = {**spec_kw, **{k: over.pop(k) for k in SPEC_KEYS if k in over}}
     if isinstance(extra.get("human"), dict):
-        extra["human"] = HumanConfig(**_known(HumanConfig, extra["human"], "human."))
+        extra["human"] = HumanConfig(**known_keys(HumanConfig, extra["human"], "human."))
     common = {
         "task": task, "steps": steps, "seed": seed, "eval_every": eval_every,
         "eval_episodes": eval_episodes, "final_eval_episodes": final_eval_episodes,
@@ -166,16 +166,16 @@ def build_spec(
     for where, d in (("", over), ("actor.", actor_over)):
         for k in common.keys() & d.keys():
             raise ValueError(f"{where + k!r} cannot be overridden: learner and actor share it")
-    _known(SACConfig, over.get("sac", {}), "sac.")
-    _known(BCConfig, over.get("bc", {}), "bc.")
-    train = TrainConfig.from_dict(_known(TrainConfig, {**common, "demos": list(demos), **over}))
-    safety = SafetyConfig(**_known(SafetyConfig, actor_over.pop("safety", {}), "actor.safety."))
+    known_keys(SACConfig, over.get("sac", {}), "sac.")
+    known_keys(BCConfig, over.get("bc", {}), "bc.")
+    train = TrainConfig.from_dict(known_keys(TrainConfig, {**common, "demos": list(demos), **over}))
+    safety = SafetyConfig(**known_keys(SafetyConfig, actor_over.pop("safety", {}), "actor.safety."))
     actor_kw = {**common, "eval_at_start": eval_episodes > 0, **actor_over, "safety": safety}
-    actor = ActorConfig(**_known(ActorConfig, actor_kw, "actor."))
+    actor = ActorConfig(**known_keys(ActorConfig, actor_kw, "actor."))
     return JobSpec(job=job, train=train, actor=actor, **extra)
 
 
-def _known(cls, values: dict, where: str = "") -> dict:
+def known_keys(cls, values: dict, where: str = "") -> dict:
     """``values``, once each of its keys is a field of ``cls`` (a ValueError names one that
     is not, as ``where`` + key)."""
     names = {f.name for f in fields(cls)}

@@ -107,6 +107,20 @@ def test_run_refuses_an_unknown_config_key_by_name(recorded, tmp_path):
     assert not (tmp_path / "r" / "job.json").exists()  # refused before anything started
 
 
+@pytest.mark.parametrize(
+    ("cfg", "named"), [({"sac": {"hiden": [64]}}, "sac.hiden"), ({"evl_every": 5}, "evl_every")]
+)
+def test_train_refuses_an_unknown_config_key_by_name(tmp_path, cfg, named):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(cfg))
+    p = _run(
+        "train", "--steps", "10", "--out", str(tmp_path / "r"), "--config", str(path), check=False
+    )
+    assert p.returncode == 2
+    assert f"unknown key {named!r}" in " ".join(p.stdout.split())
+    assert not (tmp_path / "r").exists()
+
+
 def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path):
     """``hilserve run``: the four processes over zenoh, with --config reaching each config
     (learner, actor and its safety layer, job) and the run dir holding the job's outputs."""
