@@ -8,6 +8,11 @@
   over every swap of a row. One row loads weights only between steps, as hilserve did before
   it loaded them while waiting for the robot.
 - **recorder**: MB/s written, and its cost to actor throughput (recorder on vs off).
+- **recorder, toggled**: its cost within one run, window against window: a job's
+  link+record rounds whose recorder listens in alternate 2 s windows of the wall clock
+  (``hilserve record --toggle-s``), the robot's steps/s per window from its heartbeats.
+  Each listening window is compared with the mean of its two neighbours, which cancels
+  the drift of this VM's speed that separate rounds cannot.
 - **link capacity**: transitions/s that one sender process pushes through the router into
   the learner's intake (decode, gap accounting, replay-buffer insert), and how many were lost.
 - **policy inference** at batch 1 beside LeRobot's ``select_action`` for the same network,
@@ -161,13 +166,14 @@ def link_loop(
     env: dict[str, str] | None = None,
     cpu_placement: str = "isolate",
     actor: dict | None = None,
+    recorder_args: tuple[str, ...] = (),
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``link``:
     the job's zenoh sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request
     (None: none). ``env``: environment variables for the processes (e.g.
     ``ZENOH_RUNTIME``). ``cpu_placement``: the job's (:mod:`robot_io.cpus`); placed, this
     process (router and learner stand-in) keeps to the shared cores as a runner does.
-    ``actor``: :class:`ActorConfig` overrides."""
+    ``actor``: :class:`ActorConfig` overrides. ``recorder_args``: added to the recorder's."""
     from learners.trainer import TrainConfig
     from robot_io import cpus
     from robot_io.actor import ActorConfig
@@ -188,6 +194,7 @@ def link_loop(
     js.save(spec_path)
     place = placement(js, endpoint)
     cmds = role_commands(spec_path, js, endpoint, workdir / job, place)  # the job's own argv
+    cmds["recorder/0"] += list(recorder_args)
     with cpus.restricted(None if place is None else set(place.shared)):
         report = _run_link(job, endpoint, cmds, record, workdir / job / "logs", env)
     report["cpu_placement"] = place and {"control": place.control, "shared": place.shared}
@@ -195,12 +202,14 @@ def link_loop(
 
 
 def _run_link(job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env) -> dict:
-    from robot_io.link import Keys, LivenessMonitor, open_router
+    from robot_io.link import Inbox, Keys, LivenessMonitor, open_router
+    from robot_io.messages import Heartbeat
     from robot_io.tasks import get_task
 
     router = open_router(endpoint)
     keys = Keys(job)
     monitor = LivenessMonitor(router, keys)
+    beats = Inbox(router, keys.heartbeat("robot", 0), Heartbeat)
     pub = Publisher(router, keys, get_task(TASK))
     procs = []
     env = {**os.environ, **(env or {})}
@@ -228,9 +237,13 @@ def _run_link(job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, e
             p.wait(30)
         received = pub.received
         pub.close()
+        # the robot's step count over time (a beat at most every 0.5 s, from its loop)
+        robot_beats = [(hb.stamp, hb.counters.get("steps", 0)) for hb in beats.drain()]
+        beats.close()
         monitor.close()
         router.close()
     report["consumer_received"] = received
+    report["robot_beats"] = robot_beats
     if record:
         files = sorted(logdir.glob("*.mcap"))
         report["mcap_bytes"] = sum(f.stat().st_size for f in files)
@@ -260,6 +273,72 @@ def step_split(report: dict) -> dict[str, float]:
         "obs transit": obs,
         "robot other": wait - env - cmd - obs,
         "actor own + resets": per_step - wait,
+    }
+
+
+def window_rates(
+    beats: list[tuple[float, int]], toggle_s: float, settle_s: float = 0.3
+) -> dict[int, float]:
+    """The robot's steps/s in each ``toggle_s`` window of the wall clock (window ``k``:
+    ``time.time() // toggle_s``), from its heartbeats ``(stamp, steps)`` stamped at least
+    ``settle_s`` after the window opened (a toggle lands within 0.15 s); only windows that
+    lie wholly inside the span in which the robot stepped, and hold two beats 0.8 s apart."""
+    moved = [i for i in range(1, len(beats)) if beats[i][1] > beats[i - 1][1]]
+    if len(moved) < 2:
+        return {}
+    first, last = beats[moved[0]][0], beats[moved[-1]][0]  # the robot stepped in between
+    by_window: dict[int, list[tuple[float, int]]] = {}
+    for t, n in beats:
+        k = int(t // toggle_s)
+        if t - k * toggle_s >= settle_s and k * toggle_s >= first and (k + 1) * toggle_s <= last:
+            by_window.setdefault(k, []).append((t, n))
+    return {
+        k: (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0])
+        for k, w in by_window.items()
+        if len(w) >= 2 and w[-1][0] - w[0][0] >= 0.8
+    }
+
+
+def recorder_toggled(steps: int, rounds: int, workdir: Path, toggle_s: float = 2.0) -> dict:
+    """The recorder's cost within runs: each listening window's rate over the mean of its
+    two neighbours' (``window_rates``); the job's defaults otherwise (peer sessions, robot's
+    loop isolated). What the recorder costs while idle (its process, heartbeats, writer
+    thread) is in both windows and not in this figure."""
+    ratios, per_round, mb = [], [], []
+    for _ in range(rounds):
+        rep = link_loop(steps, True, workdir, recorder_args=("--toggle-s", str(toggle_s)))
+        w = window_rates(rep["robot_beats"], toggle_s)
+        got = [
+            w[k] / statistics.mean(w[j] for j in (k - 1, k + 1) if j in w)
+            for k in w
+            if k % 2 == 0 and (k - 1 in w or k + 1 in w)
+        ]
+        ratios += got
+        per_round.append(1 - statistics.median(got) if got else None)
+        mb.append(rep["mcap_mb_per_s"])
+        print(
+            f"toggled round: {rep['steps_per_s']:.1f} steps/s, {len(got)} listening windows, "
+            f"cost {per_round[-1]:+.1%} (median)"
+            if got
+            else "toggled round: no windows",
+            flush=True,
+        )
+    if not ratios:
+        return {"windows": 0}
+    rng = np.random.default_rng(0)
+    boot = [np.mean(rng.choice(ratios, len(ratios))) for _ in range(4000)]
+    return {
+        "windows": len(ratios),
+        "toggle_s": toggle_s,
+        "cost_median": 1 - statistics.median(ratios),
+        "cost_mean": 1 - statistics.mean(ratios),
+        # neighbouring listening windows share a quiet one: a little narrower than it is
+        "cost_mean_ci95": [
+            1 - float(np.quantile(boot, 0.975)),
+            1 - float(np.quantile(boot, 0.025)),
+        ],
+        "cost_by_round": per_round,
+        "mb_per_s_half_time": statistics.median(mb),
     }
 
 
@@ -480,7 +559,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
-    ap.add_argument("--skip", nargs="*", default=[], help="overhead capacity inference idle")
+    ap.add_argument(
+        "--skip", nargs="*", default=[], help="overhead toggled capacity inference idle"
+    )
+    ap.add_argument(
+        "--toggle-steps", type=int, default=6000, help="env steps of each toggled round"
+    )
     ap.add_argument(
         "--only",
         nargs="*",
@@ -525,6 +609,17 @@ def main() -> None:
             f"\nLink capacity: {cap['per_s']:.0f} transitions/s ({cap['transitions']} of {cap['sent']} received, {cap['lost']} lost, batches of {cap['batch']})"
         )
         results["capacity"] = cap
+    if "toggled" not in args.skip:
+        tog = recorder_toggled(args.toggle_steps, args.rounds, args.out)
+        if tog["windows"]:
+            lo, hi = tog["cost_mean_ci95"]
+            print(
+                f"\nRecorder, toggled every {tog['toggle_s']:.0f} s: cost {tog['cost_median']:+.1%} "
+                f"by the median of {tog['windows']} listening windows, {tog['cost_mean']:+.1%} "
+                f"by their mean (95% CI {lo:+.1%} .. {hi:+.1%}); by round "
+                + ", ".join(f"{c:+.1%}" for c in tog["cost_by_round"] if c is not None)
+            )
+        results["recorder_toggled"] = tog
     if "overhead" not in args.skip:
         from robot_io import cpus
         from robot_io.link import HOT_INBOX

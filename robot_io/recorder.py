@@ -200,7 +200,9 @@ class Recorder:
         self._last_weights = -1e18
         self._stop = threading.Event()
         self._error: BaseException | None = None
-        self._sub = session.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(capacity))
+        self._session, self._capacity = session, capacity
+        self.listening = True  # False: the writer thread undeclares the subscriber (toggle_s)
+        self._sub = self._subscribe()
         self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
         self._thread.start()
         self.presence = Presence(session, keys, "recorder", 0, counters=self.counters)
@@ -230,11 +232,16 @@ class Recorder:
             return
         self.sink.write(key, payload, t_ns, t_ns)
 
+    def _subscribe(self) -> zenoh.Subscriber:
+        return self._session.declare_subscriber(
+            self.keys.all, zenoh.handlers.FifoChannel(self._capacity)
+        )
+
     def drain(self) -> int:
         """Write every sample waiting in the channel, in timestamp order; how many."""
         now = time.time_ns()
         batch = []
-        while (sample := self._sub.try_recv()) is not None:
+        while self._sub is not None and (sample := self._sub.try_recv()) is not None:
             batch.append((_ns(sample, now), str(sample.key_expr), sample.payload.to_bytes()))
         batch.sort(key=lambda m: m[0])
         for t, key, payload in batch:
@@ -254,6 +261,13 @@ class Recorder:
                 self.drain()
                 if stopping:
                     break
+                if self.listening != (self._sub is not None):  # only this thread uses it
+                    if self.listening:
+                        self._sub = self._subscribe()
+                    else:
+                        sub, self._sub = self._sub, None
+                        sub.undeclare()
+                    self.counters["toggles"] += 1
                 if time.monotonic() - last_flush >= self.flush_every_s:
                     self.sink.flush()
                     self.counters["flushes"] += 1
@@ -264,19 +278,29 @@ class Recorder:
         finally:
             self.sink.close()
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: threading.Event, toggle_s: float | None = None) -> None:
+        """Until ``stop``. ``toggle_s`` (benchmarks only): listen in alternate windows of
+        that many seconds of the wall clock (even ``time.time() // toggle_s``) and not in the
+        others, so that one run measures the recorder's cost, window against window
+        (``benchmarks.link``)."""
         self.presence.beat("running")
         while not stop.is_set():
             if not self._thread.is_alive():
                 raise RuntimeError(f"MCAP writer thread died: {self._error!r}")
             self.presence.beat()
-            stop.wait(0.1)
+            wait = 0.1
+            if toggle_s:
+                now = time.time()
+                self.listening = int(now // toggle_s) % 2 == 0
+                wait = min(wait, toggle_s - now % toggle_s + 1e-3)
+            stop.wait(wait)
 
     def close(self) -> list[Path]:
         """Write what has arrived, close the files, then stop listening."""
         self._stop.set()
         self._thread.join()
-        self._sub.undeclare()
+        if self._sub is not None:
+            self._sub.undeclare()
         self.presence.close()
         if self._error is not None:
             raise RuntimeError(f"MCAP writer failed: {self._error!r}")
@@ -299,6 +323,7 @@ def main(
     out_dir: str,
     metadata: dict | None = None,
     peer: bool = False,
+    toggle_s: float | None = None,
     **kw,
 ) -> None:
     from robot_io.link import open_session
@@ -308,7 +333,7 @@ def main(
     session = open_session(connect, peer=peer)
     rec = Recorder(session, Keys(job), out_dir, metadata, **kw)
     try:
-        rec.run(stop)
+        rec.run(stop, toggle_s)
     finally:
         rec.close()
         session.close()

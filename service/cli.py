@@ -363,6 +363,9 @@ def record(
         ),
     ] = False,
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    toggle_s: Annotated[
+        float, typer.Option(hidden=True, help="Benchmarks: record in alternate windows.")
+    ] = 0,
 ) -> None:
     """Record every message of a job to chunked, zstd-compressed MCAP."""
     from robot_io.recorder import main
@@ -375,6 +378,7 @@ def record(
     main(
         job, connect, str(out), meta, rotate_bytes=int(rotate_mb * 1024 * 1024),
         rotate_s=rotate_s or None, flush_every_s=flush_every_s, peer=peer,
+        toggle_s=toggle_s or None,
     )  # fmt: skip
 
 
