@@ -32,9 +32,11 @@ too; one row with ``cpu_placement: none`` faces a bare loop the scheduler places
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
+import signal
 import statistics
 import subprocess
 import threading
@@ -70,7 +72,8 @@ def bare_loop(steps: int, cpu_latency_us: int | None = 0, cpu: int | None = None
         return _bare_loop(steps)
 
 
-def _bare_loop(steps: int) -> float:
+def _bare_parts():
+    """The env, the policy (numpy, as in the actor) and the safety layer of a bare loop."""
     from learners.inference import fast_policy
     from learners.networks import TanhGaussianActor
     from robot_io.safety import SafetyLayer
@@ -80,8 +83,11 @@ def _bare_loop(steps: int) -> float:
     spec = env.spec
     torch.manual_seed(0)
     module = TanhGaussianActor(spec.obs_dim, spec.action_dim, (256, 256), False).eval()
-    policy = fast_policy(module, np.random.default_rng(0))
-    safety = SafetyLayer(spec)
+    return env, fast_policy(module, np.random.default_rng(0)), SafetyLayer(spec)
+
+
+def _bare_loop(steps: int) -> float:
+    env, policy, safety = _bare_parts()
     t0 = time.perf_counter()
     n, ep = 0, 0
     obs = env.reset(seed=ep)
@@ -96,6 +102,140 @@ def _bare_loop(steps: int) -> float:
     rate = n / (time.perf_counter() - t0)
     env.close()
     return rate
+
+
+def _bare_worker(conn, cpu: int | None, cpu_latency_us: int | None, beat_s: float = 0.25):
+    """The bare loop in a process of its own, until ``conn`` receives anything: sends
+    "ready" once built, then the list of its ``(time, steps)`` beats, one each ``beat_s``."""
+    from robot_io import cpus
+    from robot_io.latency import CpuLatencyRequest
+
+    torch.set_num_threads(1)
+    with CpuLatencyRequest(cpu_latency_us), cpus.restricted(None if cpu is None else {cpu}):
+        env, policy, safety = _bare_parts()
+        obs, n, ep = env.reset(seed=0), 0, 0
+        conn.send("ready")
+        beats, last = [], 0.0
+        with torch.inference_mode():
+            while True:
+                r = env.step(safety(obs, policy.act(obs, deterministic=False)))
+                n += 1
+                obs = r.obs
+                if r.terminated or r.truncated:
+                    ep += 1
+                    obs = env.reset(seed=ep)
+                if (now := time.time()) - last >= beat_s:
+                    beats.append((now, n))
+                    last = now
+                    if conn.poll():
+                        break
+        conn.send(beats)
+    env.close()
+
+
+class _Alternator:
+    """Runs one of two processes at a time, by windows of ``toggle_s`` of the wall clock:
+    ``even`` in even windows, ``odd`` in odd ones; the other is frozen (SIGSTOP)."""
+
+    def __init__(self, even: int, odd: int, toggle_s: float):
+        self.pids, self.toggle_s = (even, odd), toggle_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _signal(self, pid: int, sig) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            now = time.time()
+            k = int(now // self.toggle_s) % 2
+            self._signal(self.pids[1 - k], signal.SIGSTOP)  # never both running
+            self._signal(self.pids[k], signal.SIGCONT)
+            self._stop.wait(self.toggle_s - now % self.toggle_s + 1e-3)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        for pid in self.pids:
+            self._signal(pid, signal.SIGCONT)
+
+
+def overhead_alternated(
+    steps: int, rounds: int, workdir: Path, toggle_s: float = 2.0, cpu_latency_us: int | None = 0
+) -> dict:
+    """The actor overhead within runs: a job's link+record rounds (defaults: peer sessions,
+    robot's loop isolated) and a bare loop on the robot's CPU, each frozen in the other's
+    windows (even: the link, odd: the bare loop). Each link window's rate (the robot's, from
+    its heartbeats) over the mean of its two bare neighbours'."""
+    from robot_io import cpus
+
+    place = cpus.plan(1, shared_min=cpus.SHARED_MIN["isolate"])
+    core = place.control[0] if place else None
+    ratios, per_round = [], []
+    ctx = mp.get_context("spawn")
+    for _ in range(rounds):
+        conn, child = ctx.Pipe()
+        bare = ctx.Process(target=_bare_worker, args=(child, core, cpu_latency_us), daemon=True)
+        bare.start()
+        if conn.recv() != "ready":
+            raise RuntimeError("the bare loop did not start")
+        os.kill(bare.pid, signal.SIGSTOP)
+
+        @contextlib.contextmanager
+        def alternate(actor_pid: int, bare_pid: int = bare.pid):
+            alt = _Alternator(actor_pid, bare_pid, toggle_s)
+            try:
+                yield
+            finally:
+                alt.close()
+
+        try:
+            rep = link_loop(
+                steps, True, workdir, cpu_latency_us=cpu_latency_us, alternate=alternate
+            )
+        finally:
+            os.kill(bare.pid, signal.SIGCONT)
+            conn.send("stop")
+        bare_w = window_rates(conn.recv(), toggle_s)
+        bare.join(30)
+        link_w = window_rates(rep["robot_beats"], toggle_s)
+        got = [
+            rate / statistics.mean(bare_w[j] for j in (k - 1, k + 1) if j in bare_w)
+            for k, rate in link_w.items()
+            if k % 2 == 0 and (k - 1 in bare_w or k + 1 in bare_w)
+        ]
+        ratios += got
+        per_round.append(statistics.median(got) if got else None)
+        even = [r for k, r in link_w.items() if k % 2 == 0]
+        odd = [r for k, r in bare_w.items() if k % 2]
+        print(
+            f"alternated round: {len(got)} link windows, {per_round[-1]:.3f}x bare (median); "
+            f"steps/s by window, median: link {statistics.median(even):.1f}, "
+            f"bare {statistics.median(odd):.1f}"
+            if got
+            else "alternated round: no windows",
+            flush=True,
+        )
+    return _ratio_summary(ratios, per_round, toggle_s)
+
+
+def _ratio_summary(ratios: list[float], per_round: list, toggle_s: float) -> dict:
+    """Median and mean of window ratios, with a bootstrap 95% CI of the mean (windows that
+    share a neighbour are not independent: a little narrower than it is)."""
+    if not ratios:
+        return {"windows": 0}
+    rng = np.random.default_rng(0)
+    boot = [np.mean(rng.choice(ratios, len(ratios))) for _ in range(4000)]
+    return {
+        "windows": len(ratios),
+        "toggle_s": toggle_s,
+        "median": statistics.median(ratios),
+        "mean": statistics.mean(ratios),
+        "mean_ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
+        "by_round": per_round,
+    }
 
 
 class Publisher:
@@ -167,13 +307,15 @@ def link_loop(
     cpu_placement: str = "isolate",
     actor: dict | None = None,
     recorder_args: tuple[str, ...] = (),
+    alternate=None,
 ) -> dict:
     """Robot and actor as `hilserve` processes; returns the actor's own report. ``link``:
     the job's zenoh sessions (client or peer). ``cpu_latency_us``: the job's PM QoS request
     (None: none). ``env``: environment variables for the processes (e.g.
     ``ZENOH_RUNTIME``). ``cpu_placement``: the job's (:mod:`robot_io.cpus`); placed, this
     process (router and learner stand-in) keeps to the shared cores as a runner does.
-    ``actor``: :class:`ActorConfig` overrides. ``recorder_args``: added to the recorder's."""
+    ``actor``: :class:`ActorConfig` overrides. ``recorder_args``: added to the recorder's.
+    ``alternate(actor_pid)``: a context manager held while the actor runs."""
     from learners.trainer import TrainConfig
     from robot_io import cpus
     from robot_io.actor import ActorConfig
@@ -196,12 +338,14 @@ def link_loop(
     cmds = role_commands(spec_path, js, endpoint, workdir / job, place)  # the job's own argv
     cmds["recorder/0"] += list(recorder_args)
     with cpus.restricted(None if place is None else set(place.shared)):
-        report = _run_link(job, endpoint, cmds, record, workdir / job / "logs", env)
+        report = _run_link(job, endpoint, cmds, record, workdir / job / "logs", env, alternate)
     report["cpu_placement"] = place and {"control": place.control, "shared": place.shared}
     return report
 
 
-def _run_link(job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env) -> dict:
+def _run_link(
+    job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env, alternate=None
+) -> dict:
     from robot_io.link import Inbox, Keys, LivenessMonitor, open_router
     from robot_io.messages import Heartbeat
     from robot_io.tasks import get_task
@@ -222,8 +366,13 @@ def _run_link(job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, e
                 time.sleep(0.05)
         time.sleep(0.6)  # a heartbeat with each idle process's usage before the actor starts
         before = {n: monitor.heartbeat(n).counters for n in started}
-        out = subprocess.run(cmds["actor/0"], capture_output=True, text=True, check=True, env=env)
-        report = json.loads(out.stdout[out.stdout.index("{") :])
+        pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True, "env": env}
+        actor = subprocess.Popen(cmds["actor/0"], **pipes)
+        with alternate(actor.pid) if alternate else contextlib.nullcontext():
+            stdout, stderr = actor.communicate()
+        if actor.returncode:
+            raise subprocess.CalledProcessError(actor.returncode, cmds["actor/0"], stdout, stderr)
+        report = json.loads(stdout[stdout.index("{") :])
         time.sleep(0.6)  # one more heartbeat of each, with its counters and usage
         after = {n: monitor.heartbeat(n).counters for n in started}
         report["robot_counters"] = dict(after["robot/0"])
@@ -314,30 +463,17 @@ def recorder_toggled(steps: int, rounds: int, workdir: Path, toggle_s: float = 2
             if k % 2 == 0 and (k - 1 in w or k + 1 in w)
         ]
         ratios += got
-        per_round.append(1 - statistics.median(got) if got else None)
+        per_round.append(statistics.median(got) if got else None)
         mb.append(rep["mcap_mb_per_s"])
         print(
             f"toggled round: {rep['steps_per_s']:.1f} steps/s, {len(got)} listening windows, "
-            f"cost {per_round[-1]:+.1%} (median)"
+            f"cost {1 - per_round[-1]:+.1%} (median)"
             if got
             else "toggled round: no windows",
             flush=True,
         )
-    if not ratios:
-        return {"windows": 0}
-    rng = np.random.default_rng(0)
-    boot = [np.mean(rng.choice(ratios, len(ratios))) for _ in range(4000)]
     return {
-        "windows": len(ratios),
-        "toggle_s": toggle_s,
-        "cost_median": 1 - statistics.median(ratios),
-        "cost_mean": 1 - statistics.mean(ratios),
-        # neighbouring listening windows share a quiet one: a little narrower than it is
-        "cost_mean_ci95": [
-            1 - float(np.quantile(boot, 0.975)),
-            1 - float(np.quantile(boot, 0.025)),
-        ],
-        "cost_by_round": per_round,
+        **_ratio_summary(ratios, per_round, toggle_s),
         "mb_per_s_half_time": statistics.median(mb),
     }
 
@@ -560,10 +696,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("runs/bench/link"))
     ap.add_argument(
-        "--skip", nargs="*", default=[], help="overhead toggled capacity inference idle"
+        "--skip", nargs="*", default=[], help="overhead toggled alternated capacity inference idle"
     )
     ap.add_argument(
-        "--toggle-steps", type=int, default=6000, help="env steps of each toggled round"
+        "--toggle-steps",
+        type=int,
+        default=6000,
+        help="env steps of each toggled or alternated round",
     )
     ap.add_argument(
         "--only",
@@ -612,14 +751,27 @@ def main() -> None:
     if "toggled" not in args.skip:
         tog = recorder_toggled(args.toggle_steps, args.rounds, args.out)
         if tog["windows"]:
-            lo, hi = tog["cost_mean_ci95"]
+            lo, hi = tog["mean_ci95"]
             print(
-                f"\nRecorder, toggled every {tog['toggle_s']:.0f} s: cost {tog['cost_median']:+.1%} "
-                f"by the median of {tog['windows']} listening windows, {tog['cost_mean']:+.1%} "
-                f"by their mean (95% CI {lo:+.1%} .. {hi:+.1%}); by round "
-                + ", ".join(f"{c:+.1%}" for c in tog["cost_by_round"] if c is not None)
+                f"\nRecorder, toggled every {tog['toggle_s']:.0f} s: cost {1 - tog['median']:+.1%} "
+                f"by the median of {tog['windows']} listening windows, {1 - tog['mean']:+.1%} "
+                f"by their mean (95% CI {1 - hi:+.1%} .. {1 - lo:+.1%}); by round "
+                + ", ".join(f"{1 - c:+.1%}" for c in tog["by_round"] if c is not None)
             )
         results["recorder_toggled"] = tog
+    if "alternated" not in args.skip:
+        alt = overhead_alternated(
+            args.toggle_steps, args.rounds, args.out, 2.0, args.cpu_latency_us
+        )
+        if alt["windows"]:
+            lo, hi = alt["mean_ci95"]
+            print(
+                f"\nActor overhead, link+record and bare alternating every {alt['toggle_s']:.0f} s: "
+                f"{alt['median']:.3f}x bare by the median of {alt['windows']} link windows, "
+                f"{alt['mean']:.3f}x by their mean (95% CI {lo:.3f} .. {hi:.3f}); by round "
+                + ", ".join(f"{c:.3f}x" for c in alt["by_round"] if c is not None)
+            )
+        results["overhead_alternated"] = alt
     if "overhead" not in args.skip:
         from robot_io import cpus
         from robot_io.link import HOT_INBOX
