@@ -173,7 +173,7 @@ def overhead_alternated(
 
     place = cpus.plan(1, shared_min=cpus.SHARED_MIN["isolate"])
     core = place.control[0] if place else None
-    ratios, per_round = [], []
+    ratios, per_round, rates = [], [], []
     ctx = mp.get_context("spawn")
     for _ in range(rounds):
         conn, child = ctx.Pipe()
@@ -210,6 +210,7 @@ def overhead_alternated(
         per_round.append(statistics.median(got) if got else None)
         even = [r for k, r in link_w.items() if k % 2 == 0]
         odd = [r for k, r in bare_w.items() if k % 2]
+        rates.append({"link": even, "bare": odd})  # steps/s of each window, by round
         print(
             f"alternated round: {len(got)} link windows, {per_round[-1]:.3f}x bare (median); "
             f"steps/s by window, median: link {statistics.median(even):.1f}, "
@@ -218,7 +219,7 @@ def overhead_alternated(
             else "alternated round: no windows",
             flush=True,
         )
-    return _ratio_summary(ratios, per_round, toggle_s)
+    return {**_ratio_summary(ratios, per_round, toggle_s), "window_rates": rates}
 
 
 def _ratio_summary(ratios: list[float], per_round: list, toggle_s: float) -> dict:
