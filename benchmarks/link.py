@@ -167,13 +167,13 @@ def overhead_alternated(
 ) -> dict:
     """The actor overhead within runs: a job's link+record rounds (defaults: peer sessions,
     robot's loop isolated) and a bare loop on the robot's CPU, each frozen in the other's
-    windows (even: the link, odd: the bare loop). Each link window's rate (the robot's, from
-    its heartbeats) over the mean of its two bare neighbours'."""
+    windows (even: the link, odd: the bare loop). The link windows' rates (the robot's,
+    from its heartbeats) against their bare neighbours' (:func:`window_pairs`)."""
     from robot_io import cpus
 
     place = cpus.plan(1, shared_min=cpus.SHARED_MIN["isolate"])
     core = place.control[0] if place else None
-    ratios, per_round, rates = [], [], []
+    rounds_pairs = []
     ctx = mp.get_context("spawn")
     for _ in range(rounds):
         conn, child = ctx.Pipe()
@@ -201,41 +201,53 @@ def overhead_alternated(
         bare_w = window_rates(conn.recv(), toggle_s)
         bare.join(30)
         link_w = window_rates(rep["robot_beats"], toggle_s)
-        got = [
-            rate / statistics.mean(bare_w[j] for j in (k - 1, k + 1) if j in bare_w)
-            for k, rate in link_w.items()
-            if k % 2 == 0 and (k - 1 in bare_w or k + 1 in bare_w)
-        ]
-        ratios += got
-        per_round.append(statistics.median(got) if got else None)
-        even = [r for k, r in link_w.items() if k % 2 == 0]
-        odd = [r for k, r in bare_w.items() if k % 2]
-        rates.append({"link": even, "bare": odd})  # steps/s of each window, by round
+        got = window_pairs(link_w, bare_w)
+        rounds_pairs.append(got)
         print(
-            f"alternated round: {len(got)} link windows, {per_round[-1]:.3f}x bare (median); "
-            f"steps/s by window, median: link {statistics.median(even):.1f}, "
-            f"bare {statistics.median(odd):.1f}"
+            f"alternated round: {len(got)} link windows, {_ratio(got):.3f}x bare; "
+            f"steps/s by window, mean: link {np.mean([a for a, _ in got]):.1f}, "
+            f"its neighbours {np.mean([b for _, b in got]):.1f}"
             if got
             else "alternated round: no windows",
             flush=True,
         )
-    return {**_ratio_summary(ratios, per_round, toggle_s), "window_rates": rates}
+    return _ratio_summary(rounds_pairs, toggle_s)
 
 
-def _ratio_summary(ratios: list[float], per_round: list, toggle_s: float) -> dict:
-    """Median and mean of window ratios, with a bootstrap 95% CI of the mean (windows that
-    share a neighbour are not independent: a little narrower than it is)."""
-    if not ratios:
+def window_pairs(on: dict[int, float], off: dict[int, float]) -> list[tuple[float, float]]:
+    """For each even window of ``on``: its rate and the mean rate of its odd neighbours in
+    ``off`` (one or two), which cancels a drift of the machine's speed over the two."""
+    return [
+        (rate, statistics.mean(off[j] for j in (k - 1, k + 1) if j in off))
+        for k, rate in on.items()
+        if k % 2 == 0 and (k - 1 in off or k + 1 in off)
+    ]
+
+
+def _ratio(pairs) -> float:
+    """The mean rate of the windows over the mean of their neighbours' (a mean of per-window
+    ratios would be biased up by the noise of their denominators)."""
+    return sum(a for a, _ in pairs) / sum(b for _, b in pairs)
+
+
+def _ratio_summary(rounds_pairs: list[list[tuple[float, float]]], toggle_s: float) -> dict:
+    """Every round's window pairs pooled: their ratio (:func:`_ratio`) with a bootstrap 95%
+    CI over windows (windows that share a neighbour are not independent: a little narrower
+    than it is), the median of the windows' own ratios, and each round's ratio."""
+    pairs = [p for ps in rounds_pairs for p in ps]
+    if not pairs:
         return {"windows": 0}
-    rng = np.random.default_rng(0)
-    boot = [np.mean(rng.choice(ratios, len(ratios))) for _ in range(4000)]
+    a = np.array(pairs)
+    idx = np.random.default_rng(0).integers(0, len(a), (4000, len(a)))
+    boot = a[idx, 0].sum(1) / a[idx, 1].sum(1)
     return {
-        "windows": len(ratios),
+        "windows": len(pairs),
         "toggle_s": toggle_s,
-        "median": statistics.median(ratios),
-        "mean": statistics.mean(ratios),
-        "mean_ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
-        "by_round": per_round,
+        "ratio": _ratio(pairs),
+        "ratio_ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
+        "median_of_ratios": statistics.median(x / y for x, y in pairs),
+        "by_round": [_ratio(ps) if ps else None for ps in rounds_pairs],
+        "pairs": rounds_pairs,
     }
 
 
@@ -450,33 +462,25 @@ def window_rates(
 
 
 def recorder_toggled(steps: int, rounds: int, workdir: Path, toggle_s: float = 2.0) -> dict:
-    """The recorder's cost within runs: each listening window's rate over the mean of its
-    two neighbours' (``window_rates``); the job's defaults otherwise (peer sessions, robot's
+    """The recorder's cost within runs: the listening windows' rates against their quiet
+    neighbours' (:func:`window_pairs`); the job's defaults otherwise (peer sessions, robot's
     loop isolated). What the recorder costs while idle (its process, heartbeats, writer
     thread) is in both windows and not in this figure."""
-    ratios, per_round, mb = [], [], []
+    rounds_pairs, mb = [], []
     for _ in range(rounds):
         rep = link_loop(steps, True, workdir, recorder_args=("--toggle-s", str(toggle_s)))
         w = window_rates(rep["robot_beats"], toggle_s)
-        got = [
-            w[k] / statistics.mean(w[j] for j in (k - 1, k + 1) if j in w)
-            for k in w
-            if k % 2 == 0 and (k - 1 in w or k + 1 in w)
-        ]
-        ratios += got
-        per_round.append(statistics.median(got) if got else None)
+        got = window_pairs(w, w)
+        rounds_pairs.append(got)
         mb.append(rep["mcap_mb_per_s"])
         print(
             f"toggled round: {rep['steps_per_s']:.1f} steps/s, {len(got)} listening windows, "
-            f"cost {1 - per_round[-1]:+.1%} (median)"
+            f"cost {1 - _ratio(got):+.1%}"
             if got
             else "toggled round: no windows",
             flush=True,
         )
-    return {
-        **_ratio_summary(ratios, per_round, toggle_s),
-        "mb_per_s_half_time": statistics.median(mb),
-    }
+    return {**_ratio_summary(rounds_pairs, toggle_s), "mb_per_s_half_time": statistics.median(mb)}
 
 
 def swap_summary(swaps: list[tuple[float, float]], target_ms: float = 50.0) -> dict:
@@ -752,11 +756,12 @@ def main() -> None:
     if "toggled" not in args.skip:
         tog = recorder_toggled(args.toggle_steps, args.rounds, args.out)
         if tog["windows"]:
-            lo, hi = tog["mean_ci95"]
+            lo, hi = tog["ratio_ci95"]
             print(
-                f"\nRecorder, toggled every {tog['toggle_s']:.0f} s: cost {1 - tog['median']:+.1%} "
-                f"by the median of {tog['windows']} listening windows, {1 - tog['mean']:+.1%} "
-                f"by their mean (95% CI {1 - hi:+.1%} .. {1 - lo:+.1%}); by round "
+                f"\nRecorder, toggled every {tog['toggle_s']:.0f} s, {tog['windows']} listening "
+                f"windows against their quiet neighbours: cost {1 - tog['ratio']:+.1%} (95% CI "
+                f"{1 - hi:+.1%} .. {1 - lo:+.1%}; median of the windows' own "
+                f"{1 - tog['median_of_ratios']:+.1%}); by round "
                 + ", ".join(f"{1 - c:+.1%}" for c in tog["by_round"] if c is not None)
             )
         results["recorder_toggled"] = tog
@@ -765,11 +770,12 @@ def main() -> None:
             args.toggle_steps, args.rounds, args.out, 2.0, args.cpu_latency_us
         )
         if alt["windows"]:
-            lo, hi = alt["mean_ci95"]
+            lo, hi = alt["ratio_ci95"]
             print(
-                f"\nActor overhead, link+record and bare alternating every {alt['toggle_s']:.0f} s: "
-                f"{alt['median']:.3f}x bare by the median of {alt['windows']} link windows, "
-                f"{alt['mean']:.3f}x by their mean (95% CI {lo:.3f} .. {hi:.3f}); by round "
+                f"\nActor overhead, link+record and bare alternating every {alt['toggle_s']:.0f} "
+                f"s, {alt['windows']} link windows against their bare neighbours: "
+                f"{alt['ratio']:.3f}x bare (95% CI {lo:.3f} .. {hi:.3f}; median of the "
+                f"windows' own {alt['median_of_ratios']:.3f}x); by round "
                 + ", ".join(f"{c:.3f}x" for c in alt["by_round"] if c is not None)
             )
         results["overhead_alternated"] = alt
