@@ -11,8 +11,10 @@
 - **recorder, toggled**: its cost within one run, window against window: a job's
   link+record rounds whose recorder listens in alternate 2 s windows of the wall clock
   (``hilserve record --toggle-s``), the robot's steps/s per window from its heartbeats.
-  Each listening window is compared with the mean of its two neighbours, which cancels
-  the drift of this VM's speed that separate rounds cannot.
+  Each listening window is paired with the mean of its two neighbours, which cancels the
+  drift of this VM's speed that separate rounds cannot.
+- **actor overhead, alternated**: the same within one run: a job's link+record rounds and
+  a bare loop on the robot's CPU, each frozen (SIGSTOP) in the other's 2 s windows.
 - **link capacity**: transitions/s that one sender process pushes through the router into
   the learner's intake (decode, gap accounting, replay-buffer insert), and how many were lost.
 - **policy inference** at batch 1 beside LeRobot's ``select_action`` for the same network,
@@ -27,6 +29,7 @@ loop alone on the last CPU, see :mod:`robot_io.cpus`), and the bare loop runs on
 too; one row with ``cpu_placement: none`` faces a bare loop the scheduler places.
 
     .venv/bin/python -m benchmarks.link [--steps 1500] [--rounds 3] [--cpu-latency-us 0|none]
+        [--toggle-steps 6000] [--skip overhead toggled alternated capacity inference idle]
 """
 
 from __future__ import annotations
