@@ -162,7 +162,7 @@ def test_a_toggled_recorder_logs_only_while_it_listens(router, tmp_path):
     time.sleep(1.0)
     for step, listening in enumerate([True, False, True]):
         rec.listening = listening
-        time.sleep(0.5)  # the writer thread (de)clares, the peers learn of it
+        time.sleep(0.5)  # the writer thread (un)declares its subscriber, the peers learn of it
         pub.put(encode(Observation(episode=0, step=step, obs=[0.0] * 42)))
         time.sleep(0.2)
     files = rec.close()
