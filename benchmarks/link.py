@@ -89,6 +89,15 @@ def _bare_parts():
     return env, fast_policy(module, np.random.default_rng(0)), SafetyLayer(spec)
 
 
+def _bare_step(env, policy, safety, obs, ep: int):
+    """One step of a bare loop, and a reset (seeded with the next episode) where it ended
+    the episode: the next observation and episode."""
+    r = env.step(safety(obs, policy.act(obs, deterministic=False)))
+    if r.terminated or r.truncated:
+        return env.reset(seed=ep + 1), ep + 1
+    return r.obs, ep
+
+
 def _bare_loop(steps: int) -> float:
     env, policy, safety = _bare_parts()
     t0 = time.perf_counter()
@@ -96,12 +105,8 @@ def _bare_loop(steps: int) -> float:
     obs = env.reset(seed=ep)
     with torch.inference_mode():
         while n < steps:
-            r = env.step(safety(obs, policy.act(obs, deterministic=False)))
+            obs, ep = _bare_step(env, policy, safety, obs, ep)
             n += 1
-            obs = r.obs
-            if r.terminated or r.truncated:
-                ep += 1
-                obs = env.reset(seed=ep)
     rate = n / (time.perf_counter() - t0)
     env.close()
     return rate
@@ -121,12 +126,8 @@ def _bare_worker(conn, cpu: int | None, cpu_latency_us: int | None, beat_s: floa
         beats, last = [], 0.0
         with torch.inference_mode():
             while True:
-                r = env.step(safety(obs, policy.act(obs, deterministic=False)))
+                obs, ep = _bare_step(env, policy, safety, obs, ep)
                 n += 1
-                obs = r.obs
-                if r.terminated or r.truncated:
-                    ep += 1
-                    obs = env.reset(seed=ep)
                 if (now := time.time()) - last >= beat_s:
                     beats.append((now, n))
                     last = now
@@ -252,6 +253,19 @@ def _ratio_summary(rounds_pairs: list[list[tuple[float, float]]], toggle_s: floa
         "by_round": [_ratio(ps) if ps else None for ps in rounds_pairs],
         "pairs": rounds_pairs,
     }
+
+
+def _windows_text(summary: dict, cost: bool) -> str:
+    """A :func:`_ratio_summary` in words: the ratio (as a cost, 1 - ratio, where ``cost``),
+    its interval, the median of the windows' own ratios, and each round's."""
+    fmt = (lambda r: f"{1 - r:+.1%}") if cost else (lambda r: f"{r:.3f}x")
+    lo, hi = summary["ratio_ci95"]
+    ends = (hi, lo) if cost else (lo, hi)  # a cost falls as the ratio rises
+    rounds = ", ".join(fmt(c) for c in summary["by_round"] if c is not None)
+    return (
+        f"{fmt(summary['ratio'])} (95% CI {fmt(ends[0])} .. {fmt(ends[1])}; median of the "
+        f"windows' own {fmt(summary['median_of_ratios'])}); by round {rounds}"
+    )
 
 
 class Publisher:
@@ -759,13 +773,9 @@ def main() -> None:
     if "toggled" not in args.skip:
         tog = recorder_toggled(args.toggle_steps, args.rounds, args.out)
         if tog["windows"]:
-            lo, hi = tog["ratio_ci95"]
             print(
                 f"\nRecorder, toggled every {tog['toggle_s']:.0f} s, {tog['windows']} listening "
-                f"windows against their quiet neighbours: cost {1 - tog['ratio']:+.1%} (95% CI "
-                f"{1 - hi:+.1%} .. {1 - lo:+.1%}; median of the windows' own "
-                f"{1 - tog['median_of_ratios']:+.1%}); by round "
-                + ", ".join(f"{1 - c:+.1%}" for c in tog["by_round"] if c is not None)
+                "windows against their quiet neighbours: cost " + _windows_text(tog, cost=True)
             )
         results["recorder_toggled"] = tog
     if "alternated" not in args.skip:
@@ -773,13 +783,10 @@ def main() -> None:
             args.toggle_steps, args.rounds, args.out, 2.0, args.cpu_latency_us
         )
         if alt["windows"]:
-            lo, hi = alt["ratio_ci95"]
             print(
                 f"\nActor overhead, link+record and bare alternating every {alt['toggle_s']:.0f} "
-                f"s, {alt['windows']} link windows against their bare neighbours: "
-                f"{alt['ratio']:.3f}x bare (95% CI {lo:.3f} .. {hi:.3f}; median of the "
-                f"windows' own {alt['median_of_ratios']:.3f}x); by round "
-                + ", ".join(f"{c:.3f}x" for c in alt["by_round"] if c is not None)
+                f"s, {alt['windows']} link windows against their bare neighbours, x bare: "
+                + _windows_text(alt, cost=False)
             )
         results["overhead_alternated"] = alt
     if "overhead" not in args.skip:

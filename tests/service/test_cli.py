@@ -43,7 +43,8 @@ def test_record_then_train_end_to_end(recorded, tmp_path):
     assert json.loads(p.stdout)["episodes"] == 1
 
 
-def _write_cfg(tmp_path):
+def _write_cfg(tmp_path, **over):
+    """A --config file of a small, quick learner; ``over``: more (or other) top-level keys."""
     cfg = tmp_path / "cfg.json"
     cfg.write_text(
         json.dumps(
@@ -51,6 +52,7 @@ def _write_cfg(tmp_path):
                 "sac": {"hidden": [32, 32], "batch_size": 32},
                 "pretrain_steps": 10,
                 "learning_starts": 50,
+                **over,
             }
         )
     )
@@ -124,24 +126,15 @@ def test_train_refuses_an_unknown_config_key_by_name(tmp_path, cfg, named):
 def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path):
     """``hilserve run``: the four processes over zenoh, with --config reaching each config
     (learner, actor and its safety layer, job) and the run dir holding the job's outputs."""
-    cfg = tmp_path / "cfg.json"
-    cfg.write_text(
-        json.dumps(
-            {
-                "sac": {"hidden": [32, 32], "batch_size": 32},
-                "pretrain_steps": 10,
-                "learning_starts": 32,
-                "actor_warmup_steps": 32,
-                "actor": {"batch_size": 8, "safety": {"max_action": 0.5}},
-                "publish_every": 10,
-            }
-        )
-    )
+    cfg = _write_cfg(
+        tmp_path, learning_starts=32, actor_warmup_steps=32, publish_every=10,
+        actor={"batch_size": 8, "safety": {"max_action": 0.5}},
+    )  # fmt: skip
     run = tmp_path / "run"
     p = _run(
         "run", "--demos", str(recorded), "--steps", "120", "--out", str(run), "--seed", "3",
         "--eval-every", "0", "--eval-episodes", "0", "--final-eval-episodes", "1",
-        "--config", str(cfg),
+        "--config", cfg,
     )  # fmt: skip
     assert "ok" in p.stdout
     spec = json.loads((run / "job.json").read_text())
