@@ -74,7 +74,10 @@ def test_residual_actor_matches_torch():
     for o in _obs():
         np.testing.assert_allclose(fast.act(o, True), res.act(o, True), atol=TOL)
         a = fast.act(o, False)
-        assert np.all(np.abs(a - base.act(o)) <= 0.2 + 1e-6)  # within the residual's scale
+        # Within the residual's scale. The numpy base and the torch base sum in another
+        # order, so they differ by float32 error (~4e-5, as TOL says): 1e-6 held only on
+        # the AMX machine the test was written on, and failed on an AVX2-only EPYC.
+        assert np.all(np.abs(a - base.act(o)) <= 0.2 + TOL)
 
 
 def test_other_modules_stay_torch():
