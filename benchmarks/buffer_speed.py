@@ -12,7 +12,7 @@ import json
 import numpy as np
 import torch
 
-from benchmarks.common import print_table, side_by_side
+from benchmarks.common import print_table, random_transitions, side_by_side
 from benchmarks.peers import lerobot_buffer_sample
 from learners.buffer import MixedSampler, ReplayBuffer
 
@@ -22,10 +22,7 @@ OBS, ACT, FILL, BATCH = 60, 7, 50_000, 256
 def _filled(seed: int) -> ReplayBuffer:
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(100_000, OBS, ACT, seed=seed)
-    o = rng.normal(size=(FILL, OBS)).astype(np.float32)
-    buf.extend(
-        o, rng.uniform(-1, 1, (FILL, ACT)), rng.normal(size=FILL), o, np.zeros(FILL), np.zeros(FILL)
-    )
+    buf.add_batch(random_transitions(FILL, OBS, ACT, rng, done_p=0.0))
     return buf
 
 

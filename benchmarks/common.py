@@ -59,3 +59,18 @@ def print_table(title: str, results: dict[str, dict[str, float]], unit: str, bas
     for name, r in results.items():
         rng = f"{r['min_per_s']:.0f}-{r['max_per_s']:.0f}"
         print(f"{name:34s} {r['per_s']:18.1f} {rng:>19s} {r['ratio']:12.2f}")
+
+
+def random_transitions(n: int, obs_dim: int, action_dim: int, rng, done_p: float = 0.005):
+    """``n`` transitions of random observations and actions (next obs = obs)."""
+    import numpy as np
+
+    from robot_io.transitions import Transitions
+
+    f32 = np.float32
+    o = rng.normal(size=(n, obs_dim)).astype(f32)
+    return Transitions(
+        obs=o, action=rng.uniform(-1, 1, (n, action_dim)).astype(f32),
+        reward=rng.normal(size=n).astype(f32), next_obs=o, done=(rng.random(n) < done_p).astype(f32),
+        is_intervention=np.zeros(n, f32), episode_index=np.zeros(n, np.int64),
+    )  # fmt: skip

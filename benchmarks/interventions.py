@@ -20,14 +20,14 @@ from pathlib import Path
 MODES = ("none", "scripted")
 
 
-def job_spec(mode: str, seed: int, demos: str, args) -> object:
-    from service.runner import build_spec
+def job_config(mode: str, seed: int, demos: str, args):
+    from learners.config import JobConfig
 
-    return build_spec(
-        f"iv-{mode}-s{seed}", task="lift", steps=args.steps, seed=seed,
-        eval_every=args.eval_every, eval_episodes=args.episodes,
-        final_eval_episodes=args.episodes, demos=[demos],
-        overrides={"human": json.loads(args.human)}, interventions=mode,
+    return JobConfig(
+        task="lift", steps=args.steps, seed=seed, datasets=[demos], interventions=mode,
+        eval={"every": args.eval_every, "episodes": args.episodes,
+              "final_episodes": args.episodes},
+        human=json.loads(args.human),
     )  # fmt: skip
 
 
@@ -38,7 +38,8 @@ def run_one(mode: str, seed: int, demos: str, out: Path, args) -> dict:
     if (run_dir / "summary.json").exists():  # finished earlier: keep it
         return json.loads((run_dir / "summary.json").read_text()) | {"dir": str(run_dir)}
     t = time.time()
-    res = JobRunner(job_spec(mode, seed, demos, args), run_dir, progress=False).run()
+    cfg = job_config(mode, seed, demos, args)
+    res = JobRunner(f"iv-{mode}-s{seed}", cfg, run_dir, progress=False).run()
     s = res.summary | {"dir": str(run_dir)}
     print(
         f"[{time.strftime('%H:%M:%S')}] {mode} seed {seed}: ok={res.ok} steps_to_90="
@@ -51,7 +52,7 @@ def run_one(mode: str, seed: int, demos: str, out: Path, args) -> dict:
 
 def takeover_share(run_dir: str | Path) -> tuple[float, float]:
     """Share of training episodes with a takeover in the first and the last quarter."""
-    from learners.trainer import read_metrics
+    from learners.metrics import read_metrics
 
     rows = [r for r in read_metrics(Path(run_dir) / "metrics.jsonl") if r["kind"] == "human"]
     q = max(len(rows) // 4, 1)
@@ -60,7 +61,7 @@ def takeover_share(run_dir: str | Path) -> tuple[float, float]:
 
 
 def episode_rows(run_dir: str | Path) -> list[dict]:
-    from learners.trainer import read_metrics
+    from learners.metrics import read_metrics
 
     return [r for r in read_metrics(Path(run_dir) / "metrics.jsonl") if r["kind"] == "episode"]
 
@@ -134,7 +135,7 @@ def table(results: dict[str, list[dict]], budget: int, bin_steps: int) -> str:
     for mode, runs in results.items():
         if not runs:
             continue
-        from learners.trainer import steps_to_threshold
+        from learners.evaluation import steps_to_threshold
 
         steps = [s["steps_to_90"] for s in runs]
         later = [steps_to_threshold([e for e in s["evals"] if e["step"] > 0], 0.9) for s in runs]

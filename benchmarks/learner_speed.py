@@ -15,7 +15,7 @@ import json
 import numpy as np
 import torch
 
-from benchmarks.common import print_table, side_by_side
+from benchmarks.common import print_table, random_transitions, side_by_side
 from benchmarks.peers import lerobot_sac_update, sb3_sac_train
 from learners.buffer import MixedSampler, ReplayBuffer
 from learners.sac import SAC, SACConfig
@@ -32,16 +32,7 @@ def hilserve_update(**cfg) -> callable:
     bufs = []
     for seed in (0, 1):
         buf = ReplayBuffer(100_000, OBS, ACT, seed=seed)
-        n = 10_000
-        o = rng.normal(size=(n, OBS)).astype(np.float32)
-        buf.extend(
-            o,
-            rng.uniform(-1, 1, (n, ACT)),
-            rng.normal(size=n),
-            o,
-            rng.random(n) < 0.005,
-            np.zeros(n),
-        )
+        buf.add_batch(random_transitions(10_000, OBS, ACT, rng))
         bufs.append(buf)
     sampler = MixedSampler(bufs[0], bufs[1], BATCH)
     # Like the trainer: metrics (gradient norms, floats) only on logged steps.

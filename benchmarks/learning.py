@@ -22,158 +22,101 @@ import statistics
 import time
 from pathlib import Path
 
-# name -> (algo, use demos, TrainConfig overrides, SACConfig overrides)
-METHODS: dict[str, tuple[str, bool, dict, dict]] = {
-    "sac+demos": ("sac", True, {}, {}),
+# name -> (how it runs: "train" in one process or "link" as a whole job over zenoh, the
+# JobConfig fields it sets over the benchmark's own)
+Method = tuple[str, dict]
+METHODS: dict[str, Method] = {
+    "sac+demos": ("train", {}),
     "sac scratch": (
-        "sac",
-        False,
-        {"pretrain_steps": 0, "random_steps": 1000, "learning_starts": 1000},
-        {"bc_alpha": 0.0},
+        "train",
+        {
+            "datasets": [],
+            "learner": {
+                "pretrain_steps": 0,
+                "random_steps": 1000,
+                "learning_starts": 1000,
+                "bc_alpha": 0.0,
+            },
+        },
     ),
-    "bc": ("bc", True, {}, {}),
+    "bc": ("train", {"learner": {"algo": "bc"}}),
 }
-ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
+# Variants of the recipe that measured worse (AWR, IBRL's proposal, a residual actor, success
+# replay, the gripper from BC only, init_std, a success bonus) were removed from the code
+# after their runs; docs/BENCHMARKS.md keeps their results, and e4ff114 their code.
+ABLATIONS: dict[str, Method] = {
     "sac+demos (default)": METHODS["sac+demos"],
-    "- BC term (bc_alpha 0)": ("sac", True, {}, {"bc_alpha": 0.0}),
-    "- BC pre-training": ("sac", True, {"pretrain_steps": 0}, {}),
-    "- LayerNorm critics": ("sac", True, {}, {"layer_norm": False}),
-    "bf16 learner": ("sac", True, {}, {"precision": "bf16"}),
-    "+ IBRL BC proposal": ("sac", True, {}, {"bc_proposal": True}),
-    "+ 10 critics, subset 2": ("sac", True, {}, {"num_critics": 10, "critic_subset": 2}),
-    "+ success replay": ("sac", True, {"success_to_offline": True}, {}),
-    "+ gripper from BC only": ("sac", True, {}, {"bc_only_dims": (6,)}),
-    "+ gripper BC + success replay + std 0.05 + entropy -7": (
-        "sac",
-        True,
-        {"success_to_offline": True},
-        {"bc_only_dims": (6,), "init_std": 0.05, "target_entropy": -7.0},
-    ),
-    "+ gripper BC + success replay + std 0.05 + entropy -14": (
-        "sac",
-        True,
-        {"success_to_offline": True},
-        {"bc_only_dims": (6,), "init_std": 0.05, "target_entropy": -14.0},
-    ),
-    "+ dense + gripper BC + success replay": (
-        "sac",
-        True,
-        {"reward": "dense", "success_bonus": 33.0, "success_to_offline": True},
-        {"bc_only_dims": (6,)},
-    ),
-    "+ dense + gripper BC + success replay + bc_alpha 0.25": (
-        "sac",
-        True,
-        {"reward": "dense", "success_bonus": 33.0, "success_to_offline": True},
-        {"bc_only_dims": (6,), "bc_alpha": 0.25},
-    ),
-    "+ gripper BC + success replay + bc_alpha 0.1": (
-        "sac",
-        True,
-        {"success_to_offline": True},
-        {"bc_only_dims": (6,), "bc_alpha": 0.1},
-    ),
-    "+ gripper from BC only + success replay": (
-        "sac",
-        True,
-        {"success_to_offline": True},
-        {"bc_only_dims": (6,)},
-    ),
-    "+ dense reward + success bonus": ("sac", True, {"reward": "dense", "success_bonus": 33.0}, {}),
-    "awr actor": ("sac", True, {}, {"actor_objective": "awr"}),
-    "awr actor + success replay": (
-        "sac",
-        True,
-        {"success_to_offline": True},
-        {"actor_objective": "awr"},
-    ),
+    "- BC term (bc_alpha 0)": ("train", {"learner": {"bc_alpha": 0.0}}),
+    "- BC pre-training": ("train", {"learner": {"pretrain_steps": 0}}),
+    "- LayerNorm critics": ("train", {"learner": {"layer_norm": False}}),
+    "bf16 learner": ("train", {"learner": {"precision": "bf16"}}),
+    "+ 10 critics, subset 2": ("train", {"learner": {"num_critics": 10, "critic_subset": 2}}),
+    "+ dense reward": ("train", {"reward": "dense"}),
 }
-
-
 # The same recipe as a whole job over the link: JobRunner, as `hilserve run` starts it.
-LINK: dict[str, tuple[str, bool, dict, dict]] = {
+LINK: dict[str, Method] = {
     "sac+demos": METHODS["sac+demos"],
-    "sac+demos over the link": ("link", True, {}, {}),
+    "sac+demos over the link": ("link", {}),
 }
-# ActorConfig and JobSpec overrides ride in the TrainConfig overrides' "actor" and "spec"
-# entries.
-LINK_ABLATIONS: dict[str, tuple[str, bool, dict, dict]] = {
+LINK_ABLATIONS: dict[str, Method] = {
     "sac+demos over the link without the safety layer": (
         "link",
-        True,
         {"actor": {"safety": {"enabled": False}}},
-        {},
     ),
     # fresher weights and data: publish every 10 updates (default 50), ship every 8
     # transitions (default 64)
     "sac+demos over the link with tight sync": (
         "link",
-        True,
-        {"actor": {"batch_size": 8}, "spec": {"publish_every": 10}},
-        {},
+        {"actor": {"batch_size": 8}, "publish_every": 10},
     ),
 }
 
 
-def _run_link(job: dict) -> dict:
-    from service.runner import JobRunner, build_spec
+def job_config(job: dict):
+    """The run's JobConfig: the benchmark's task, demos, budget, seed and evaluations, with
+    the method's fields over them (BC: its gradient-step budget and evaluation interval)."""
+    from learners.config import JobConfig, merged
 
-    _, _, tkw, skw = job["method"]
-    over = dict(tkw)  # TrainConfig keys, "actor", and JobSpec keys in "spec"
-    over |= over.pop("spec", {})
-    spec = build_spec(
-        f"bench-{Path(job['dir']).name}".replace("+", "-"),  # ids of letters, digits, _ and -
-        task="lift", steps=job["steps"], seed=job["seed"], eval_every=job["eval_every"],
-        eval_episodes=job["episodes"], final_eval_episodes=job["episodes"],
-        demos=[job["demos"]], overrides={**over, "sac": skw},
-    )  # fmt: skip
-    t = time.time()
-    result = JobRunner(spec, job["dir"], progress=False).run()
-    if not result.ok:
-        raise RuntimeError(f"{job['name']} seed {job['seed']}: {result.reason}")
-    summary = {**result.summary, "name": job["name"], "seed": job["seed"], "dir": job["dir"]}
-    summary["wall_s"] = time.time() - t
-    print(f"[{time.strftime('%H:%M:%S')}] {job['name']} seed {job['seed']}: final "
-          f"{summary['final_eval']['success_rate']:.2f} steps_to_90 {summary.get('steps_to_90')} "
-          f"lost {summary['lost_transitions']} ({summary['wall_s']:.0f}s)", flush=True)  # fmt: skip
-    return summary
+    _, over = job["method"]
+    bc = over.get("learner", {}).get("algo") == "bc"
+    base = {
+        "task": "lift", "datasets": [job["demos"]], "seed": job["seed"],
+        "steps": job["bc_steps"] if bc else job["steps"],
+        "eval": {"every": job["bc_eval_every"] if bc else job["eval_every"],
+                 "episodes": job["episodes"], "final_episodes": job["episodes"]},
+    }  # fmt: skip
+    return JobConfig.model_validate(merged(base, over))
 
 
 def _run(job: dict) -> dict:
     import torch
 
-    if job["method"][0] == "link":
-        return _run_link(job)
-
-    from learners.bc import BCConfig
-    from learners.sac import SACConfig
-    from learners.trainer import TrainConfig, train
-
-    torch.set_num_threads(1)
-    algo, use_demos, tkw, skw = job["method"]
-    kwargs = {
-        "task": "lift",
-        "algo": algo,
-        "demos": [job["demos"]] if use_demos else [],
-        "steps": job["bc_steps"] if algo == "bc" else job["steps"],
-        "seed": job["seed"],
-        "eval_every": job["bc_eval_every"] if algo == "bc" else job["eval_every"],
-        "eval_episodes": job["episodes"],
-        "final_eval_episodes": job["episodes"],
-        **tkw,
-    }
-    cfg = TrainConfig(**kwargs, sac=SACConfig(**skw), bc=BCConfig(steps=job["bc_steps"]))
     t = time.time()
-    summary = train(cfg, job["dir"], progress=False)
-    summary["name"], summary["seed"], summary["dir"] = job["name"], job["seed"], job["dir"]
+    cfg = job_config(job)
+    if job["method"][0] == "link":
+        from service.runner import JobRunner
+
+        job_id = f"bench-{Path(job['dir']).name}".replace("+", "-")  # letters, digits, _ and -
+        result = JobRunner(job_id, cfg, job["dir"], progress=False).run()
+        if not result.ok:
+            raise RuntimeError(f"{job['name']} seed {job['seed']}: {result.reason}")
+        summary = result.summary
+    else:
+        from learners.trainer import train
+
+        torch.set_num_threads(1)
+        summary = train(cfg, job["dir"], progress=False)
+    summary = {**summary, "name": job["name"], "seed": job["seed"], "dir": job["dir"]}
     summary["wall_s"] = time.time() - t
-    print(f"[{time.strftime('%H:%M:%S')}] {job['name']} seed {job['seed']}: final {summary['final_eval']['success_rate']:.2f}"
-          f" steps_to_90 {summary.get('steps_to_90')} ({summary['wall_s']:.0f}s)", flush=True)  # fmt: skip
+    lost = f" lost {summary['lost_transitions']}" if "lost_transitions" in summary else ""
+    print(f"[{time.strftime('%H:%M:%S')}] {job['name']} seed {job['seed']}: final "
+          f"{summary['final_eval']['success_rate']:.2f} steps_to_90 {summary.get('steps_to_90')}"
+          f"{lost} ({summary['wall_s']:.0f}s)", flush=True)  # fmt: skip
     return summary
 
 
 def _evals(run_dir: str) -> list[dict]:
-    from learners.trainer import read_metrics
+    from learners.metrics import read_metrics
 
     return [r for r in read_metrics(Path(run_dir) / "metrics.jsonl") if r["kind"] == "eval"]
 
@@ -187,8 +130,9 @@ def _stays(
     return all(e["success_rate"] >= threshold - slack for e in evals if e["step"] >= step)
 
 
-def table_algo(name: str) -> str:
-    return {**METHODS, **ABLATIONS, **LINK, **LINK_ABLATIONS}[name][0]
+def is_offline(name: str) -> bool:
+    over = {**METHODS, **ABLATIONS, **LINK, **LINK_ABLATIONS}[name][1]
+    return over.get("learner", {}).get("algo") == "bc"
 
 
 def summarise(results: list[dict], names: list[str]) -> str:
@@ -204,7 +148,7 @@ def summarise(results: list[dict], names: list[str]) -> str:
         evs = [_evals(r["dir"]) for r in rs]
         steps = [r.get("steps_to_90") for r in rs]
         reached = [s for s in steps if s is not None]
-        offline = table_algo(name) == "bc"
+        offline = is_offline(name)
         if offline:
             med = "n/a (offline, no env steps)"
         elif len(reached) == len(steps):
@@ -279,7 +223,7 @@ def main() -> None:
     # The same 20 episodes with robosuite's shaped reward, for the dense-reward methods.
     dense_demos = str(Path(demos).with_name(Path(demos).name + "_dense"))
     if (
-        any(m[2].get("reward") == "dense" for m in table.values())
+        any(m[1].get("reward") == "dense" for m in table.values())
         and not Path(dense_demos, "meta", "info.json").exists()
     ):
         print(record_demos("lift", 20, dense_demos, reward="dense", **recipe))
@@ -288,7 +232,7 @@ def main() -> None:
             "name": name,
             "method": m,
             "seed": seed,
-            "demos": dense_demos if m[2].get("reward") == "dense" else demos,
+            "demos": dense_demos if m[1].get("reward") == "dense" else demos,
             "steps": args.steps,
             "eval_every": args.eval_every,
             "episodes": args.episodes,
@@ -303,7 +247,7 @@ def main() -> None:
     ]
     # The first method's seeds first (the headline figure), then the short BC runs.
     first = next(iter(table))
-    jobs.sort(key=lambda j: (j["name"] != first, j["method"][0] != "bc"))
+    jobs.sort(key=lambda j: (j["name"] != first, not is_offline(j["name"])))
     if any(m[0] == "link" for m in table.values()):  # each seed's pair side by side
         jobs.sort(key=lambda j: j["seed"])
     if args.summarise_only:
@@ -331,14 +275,14 @@ def main() -> None:
     groups = {
         n: [Path(r["dir"]) / "metrics.jsonl" for r in results if r["name"] == n]
         for n in table
-        if table[n][0] != "bc"
+        if not is_offline(n)
     }
     hlines = {
         f"{n} (offline, median final)": statistics.median(
             r["final_eval"]["success_rate"] for r in results if r["name"] == n
         )
         for n in table
-        if table[n][0] == "bc" and any(r["name"] == n for r in results)
+        if is_offline(n) and any(r["name"] == n for r in results)
     }
     plot_curves(
         groups,

@@ -273,8 +273,9 @@ class Publisher:
     (and answers the actor's first query), consumes and counts transitions."""
 
     def __init__(self, session, keys, spec, period_s: float = 0.25):
-        from learners.networks import TanhGaussianActor
         from learners.process import actor_bytes
+
+        from learners.networks import TanhGaussianActor
         from robot_io.link import Inbox
         from robot_io.messages import TransitionBatch
 
@@ -346,9 +347,10 @@ def link_loop(
     process (router and learner stand-in) keeps to the shared cores as a runner does.
     ``actor``: :class:`ActorConfig` overrides. ``recorder_args``: added to the recorder's.
     ``alternate(actor_pid)``: a context manager held while the actor runs."""
+    from robot_io.actor import ActorConfig
+
     from learners.trainer import TrainConfig
     from robot_io import cpus
-    from robot_io.actor import ActorConfig
     from robot_io.link import free_port
     from service.runner import JobSpec, placement, role_commands
 
@@ -376,7 +378,8 @@ def link_loop(
 def _run_link(
     job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env, alternate=None
 ) -> dict:
-    from robot_io.link import Inbox, Keys, LivenessMonitor, open_router
+    from robot_io.link import Inbox, Keys, open_router
+    from robot_io.liveness import LivenessMonitor
     from robot_io.messages import Heartbeat
     from robot_io.tasks import get_task
 
@@ -576,6 +579,7 @@ def link_capacity(batches: int = 1500, n: int = 64) -> dict:
     import tempfile
 
     from learners.process import Learner
+
     from learners.sac import SACConfig
     from learners.trainer import TrainConfig
     from robot_io.link import Keys, free_port, open_router, open_session

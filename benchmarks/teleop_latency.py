@@ -29,12 +29,12 @@ import numpy as np
 
 def measure(pacing: str, commands: int, workdir: Path) -> dict:
     from benchmarks.link import Publisher
-    from learners.trainer import TrainConfig
-    from robot_io.actor import ActorConfig
-    from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, open_router
+    from learners.config import JobConfig
+    from robot_io.link import Inbox, Keys, free_port, open_router
+    from robot_io.liveness import LivenessMonitor
     from robot_io.messages import Observation, TeleopCommand, encode
     from robot_io.tasks import get_task
-    from service.runner import JobSpec, role_commands
+    from service.runner import role_commands
 
     job = f"tl{pacing}{int(time.time()) % 10**6}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -42,11 +42,10 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
     keys = Keys(job)
     monitor = LivenessMonitor(router, keys)
     pub_w = Publisher(router, keys, get_task("lift"))
-    cfg = ActorConfig(steps=10**9, eval_episodes=0, final_eval_episodes=0, eval_at_start=False)
+    js = JobConfig(steps=10**7, eval={"episodes": 0, "final_episodes": 0}, pacing=pacing)
     spec_path = workdir / f"{job}.json"
-    js = JobSpec(job=job, train=TrainConfig(), actor=cfg, pacing=pacing)
     js.save(spec_path)
-    cmds = role_commands(spec_path, js, endpoint, workdir / job)  # the job's own argv
+    cmds = role_commands(job, spec_path, js, endpoint, workdir / job)  # the job's own argv
     procs = [
         subprocess.Popen(cmds[name], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for name in ("robot/0", "actor/0")

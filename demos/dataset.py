@@ -17,7 +17,8 @@ from typing import Literal
 
 import numpy as np
 
-from robot_io.tasks import TaskSpec, get_task
+from robot_io.tasks import TaskSpec, get_task, task_reward
+from robot_io.transitions import Transitions
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -91,36 +92,6 @@ def lerobot_features(spec: TaskSpec, cameras: tuple[str, ...] = (), image_size: 
             "names": ["height", "width", "channel"],
         }
     return feats
-
-
-@dataclass
-class Transitions:
-    """Flat arrays of (s, a, r, s', done) with one row per transition.
-
-    ``done`` is the terminal flag used for bootstrapping (success under termination), not the
-    end of the episode: a transition cut by the horizon is not terminal.
-    """
-
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    done: np.ndarray
-    is_intervention: np.ndarray
-    episode_index: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.obs)
-
-    @property
-    def num_episodes(self) -> int:
-        return len(np.unique(self.episode_index))
-
-    @classmethod
-    def concat(cls, parts: list[Transitions]) -> Transitions:
-        return cls(
-            *(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__)
-        )
 
 
 @dataclass
@@ -351,11 +322,10 @@ def load_transitions(
         terminal = ended & success
     else:
         success, terminal = None, ended & last
-    r = (
-        success.astype(np.float32)
-        if (reward == "sparse" and success is not None)
-        else stored_reward
-    )
+    if reward == "sparse" and success is not None:
+        r = np.asarray([task_reward("sparse", s, 0.0) for s in success], np.float32)
+    else:
+        r = stored_reward
     next_obs = np.empty_like(obs)
     next_obs[:-1] = obs[1:]
     next_obs[last] = obs[last]

@@ -22,13 +22,13 @@ from demos.dataset import (
     REWARD,
     STATE,
     SUCCESS,
-    Transitions,
     lerobot_features,
     skip_empty_image_embedding,
 )
-from robot_io.logs import LogFiles
+from robot_io.logs import LogFiles, spec_setting
 from robot_io.messages import DecodeError, TransitionBatch, decode
 from robot_io.tasks import get_task
+from robot_io.transitions import Transitions
 
 Only = Literal["interventions", "successes"]
 
@@ -77,7 +77,7 @@ def read_log_transitions(paths) -> LogTransitions:
         except DecodeError:
             continue  # the learner dropped it too
         batches[(b.actor, b.first)] = b
-    task = (logs.job_spec or {}).get("train", {}).get("task")
+    task = spec_setting(logs.job_spec, "task")
     cols: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated",
                                              "truncated", "is_intervention", "episode", "step")}  # fmt: skip
     actors: list[int] = []

@@ -6,36 +6,33 @@ HIL-SERL paper's table); trained offline on the demo buffer only.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+from typing import Annotated, Literal
 
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 
 from learners.buffer import Batch
 from learners.networks import TanhGaussianActor
 
 
-@dataclass
-class BCConfig:
-    """BC hyper-parameters; each default names where it comes from."""
+class BCConfig(BaseModel):
+    """Behaviour cloning on the demos alone (``"learner": {"algo": "bc"}``): offline, so the
+    job's ``steps`` count gradient steps. Each default names where it comes from."""
 
-    hidden: tuple[int, ...] = (256, 256)
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    algo: Literal["bc"] = "bc"
+    """Behaviour cloning: the SAC actor's network regressed onto the demonstrated actions."""
+    hidden: tuple[Annotated[int, Field(ge=1, le=4096)], ...] = Field((256, 256), min_length=1)
     """Hidden sizes: the SAC actor's, so BC and SAC differ only in how they learn."""
-    lr: float = 3e-4
+    lr: float = Field(3e-4, ge=0, le=1)
     """Adam learning rate, as for the SAC actor (SB3, HIL-SERL)."""
-    batch_size: int = 256
+    batch_size: int = Field(256, ge=1, le=65_536)
     """Batch size. HIL-SERL's BC baseline and LeRobot use 256."""
-    steps: int = 20_000
-    """Gradient steps: the fixed budget of the lift benchmark. Measured there (20 demos), success
-    peaks at 2.5k-5k steps (80-90%) and overfitting brings it to 30-60% by 20k; early stopping
-    on a held-out episode is not implemented yet."""
-    weight_decay: float = 0.0
+    weight_decay: float = Field(0.0, ge=0)
     """Adam weight decay. None in HIL-SERL's BC."""
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
+    obs_norm: bool = True
+    """Standardise observations by the demos' per-feature stats, as the SAC learner does."""
 
 
 TARGET_LIMIT = 0.98
@@ -49,27 +46,9 @@ def bc_target(action: torch.Tensor) -> torch.Tensor:
     return action.clamp(-TARGET_LIMIT, TARGET_LIMIT)
 
 
-def bc_errors(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-row sum-over-dimensions squared error against the clamped target."""
-    return ((pred - bc_target(target)) ** 2).sum(-1)
-
-
 def bc_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """:func:`bc_errors`, batch mean."""
-    return bc_errors(pred, target).mean()
-
-
-def bc_nll(actor: TanhGaussianActor, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Negative log-likelihood of the clamped demonstrated action under pi(.|s): unlike the
-    MSE it also fits the policy's spread to the demonstrations' own, so the exploration of the
-    first online episodes looks like the demonstrator rather than like an untrained std."""
-    mean, log_std = actor.dist_params(obs)
-    a = bc_target(target)
-    u = torch.atanh(a)
-    logp = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(
-        -1
-    )
-    return -(logp - torch.log1p(-(a**2)).sum(-1)).mean()
+    """Sum-over-dimensions squared error against the clamped target, batch mean."""
+    return ((pred - bc_target(target)) ** 2).sum(-1).mean()
 
 
 def bc_loss(actor: TanhGaussianActor, batch: Batch) -> torch.Tensor:
@@ -94,6 +73,9 @@ class BC:
         )
         self.num_updates = 0
 
+    def networks(self) -> list[torch.nn.Module]:
+        return [self.actor]
+
     def update(self, batch: Batch) -> dict[str, float]:
         loss = bc_loss(self.actor, batch)
         self.opt.zero_grad(set_to_none=True)
@@ -101,3 +83,18 @@ class BC:
         self.opt.step()
         self.num_updates += 1
         return {"bc_loss": float(loss.detach())}
+
+    def state_dicts(self) -> dict[str, dict]:
+        return {
+            "actor": self.actor.state_dict(),
+            "train_state": {
+                "opt": self.opt.state_dict(),
+                "num_updates": self.num_updates,
+                "config": self.cfg.model_dump(mode="json"),
+            },
+        }
+
+    def load_state_dicts(self, d: dict[str, dict]) -> None:
+        self.actor.load_state_dict(d["actor"])
+        self.opt.load_state_dict(d["train_state"]["opt"])
+        self.num_updates = d["train_state"]["num_updates"]

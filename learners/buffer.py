@@ -1,6 +1,7 @@
 """Replay buffers over preallocated storage, and the RLPD online/offline batch mixer.
 
-Every field of a transition lives in one row of a single float32 tensor, so drawing a batch
+A buffer takes :class:`robot_io.transitions.Transitions` (numpy columns) whole. Every field
+of a transition lives in one row of a single float32 tensor, so drawing a batch
 is one ``index_select`` per buffer written straight into a preallocated batch tensor; the
 typed :class:`Batch` holds views into it.
 """
@@ -12,6 +13,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import Tensor
+
+from robot_io.transitions import Transitions
 
 
 class Batch(NamedTuple):
@@ -73,44 +76,30 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.capacity if self.full else self.pos
 
-    def _rows(self, obs, action, reward, next_obs, done, is_intervention) -> Tensor:
-        n = len(obs)
-        rows = np.empty((n, self.layout.width), dtype=np.float32)
-        L = self.layout
-        rows[:, L.obs] = obs
-        rows[:, L.action] = action
-        rows[:, L.reward] = np.reshape(reward, n)
-        rows[:, L.next_obs] = next_obs
-        rows[:, L.done] = np.reshape(done, n)
-        rows[:, L.is_intervention] = np.reshape(is_intervention, n)
-        return torch.from_numpy(rows)
-
-    def add(self, obs, action, reward, next_obs, done, is_intervention=False) -> None:
-        """Append one transition."""
-        self.extend(
-            obs[None], np.asarray(action)[None], [reward], next_obs[None], [done], [is_intervention]
-        )
-
-    def extend(self, obs, action, reward, next_obs, done, is_intervention) -> None:
-        """Append a batch of transitions (numpy arrays with a leading batch dimension)."""
-        rows = self._rows(obs, action, reward, next_obs, done, is_intervention)
-        n = len(rows)
+    def add_batch(self, tr: Transitions) -> None:
+        """Append transitions (a :class:`Transitions`; the oldest rows are overwritten once
+        the buffer is full)."""
+        n, L = len(tr), self.layout
+        rows = np.empty((n, L.width), dtype=np.float32)
+        rows[:, L.obs] = tr.obs
+        rows[:, L.action] = tr.action
+        rows[:, L.reward] = tr.reward
+        rows[:, L.next_obs] = tr.next_obs
+        rows[:, L.done] = tr.done
+        rows[:, L.is_intervention] = tr.is_intervention
+        t = torch.from_numpy(rows)
         if n > self.capacity:
-            rows, n = rows[-self.capacity :], self.capacity
+            t, n = t[-self.capacity :], self.capacity
         end = self.pos + n
         if end <= self.capacity:
-            self.storage[self.pos : end] = rows
+            self.storage[self.pos : end] = t
         else:
             first = self.capacity - self.pos
-            self.storage[self.pos :] = rows[:first]
-            self.storage[: n - first] = rows[first:]
+            self.storage[self.pos :] = t[:first]
+            self.storage[: n - first] = t[first:]
         if end >= self.capacity:
             self.full = True
         self.pos = end % self.capacity
-
-    def extend_transitions(self, tr) -> None:
-        """Append a :class:`demos.dataset.Transitions`."""
-        self.extend(tr.obs, tr.action, tr.reward, tr.next_obs, tr.done, tr.is_intervention)
 
     def sample_into(self, out: Tensor) -> None:
         """Fill ``out`` (n, width) with uniformly drawn transitions."""
@@ -188,44 +177,3 @@ class MixedSampler:
             else self._out.to(self.device, non_blocking=True)
         )
         return self.layout.batch(rows, k)
-
-
-def add_transition(
-    online: ReplayBuffer,
-    offline: ReplayBuffer,
-    obs,
-    action,
-    reward,
-    next_obs,
-    done,
-    is_intervention: bool,
-) -> None:
-    """Route one transition: every transition goes online; interventions also go offline, as
-    in HIL-SERL and LeRobot, so human corrections are replayed at the demo rate."""
-    online.add(obs, action, reward, next_obs, done, is_intervention)
-    if is_intervention:
-        offline.add(obs, action, reward, next_obs, done, is_intervention)
-
-
-class SuccessReplay:
-    """Self-imitation (Oh et al. 2018): holds each running episode's transitions and appends
-    the whole episode to ``offline`` when it ends in success (a terminal transition: the
-    tasks end on success only); an episode cut by the horizon or labelled a failure is
-    dropped. ``key`` names the episode (e.g. ``(actor, episode)``) so that several actors'
-    interleaved episodes stay apart."""
-
-    def __init__(self, offline: ReplayBuffer):
-        self.offline = offline
-        self.pending: dict = {}
-        self.episodes = 0  # successful episodes appended so far
-
-    def add(self, key, obs, action, reward, next_obs, done, truncated, is_intervention) -> None:
-        rows = self.pending.setdefault(key, [])
-        rows.append((obs, action, reward, next_obs, done, is_intervention))
-        if done:
-            del self.pending[key]
-            cols = list(zip(*rows, strict=True))
-            self.offline.extend(*(np.asarray(c) for c in cols))
-            self.episodes += 1
-        elif truncated:
-            del self.pending[key]

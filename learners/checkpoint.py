@@ -14,6 +14,7 @@ so a crash never leaves a half-written checkpoint under the final name.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from typing import Any
 import torch
 from safetensors.torch import load, load_file, save_file
 
-from learners.networks import ResidualActor, TanhGaussianActor, build_actor
+from learners.networks import TanhGaussianActor, build_actor
 
 
 def _fsync_dir(path: Path) -> None:
@@ -45,8 +46,11 @@ def _write(path: Path, obj: Any) -> None:
         os.fsync(f.fileno())
 
 
-def save_checkpoint(root: str | Path, name: str, parts: dict[str, Any], meta: dict) -> Path:
-    """Write ``parts`` (``{"actor": state_dict, ...}``) and ``meta`` atomically to root/name."""
+def save_checkpoint(
+    root: str | Path, name: str, parts: dict[str, Any], meta: dict, keep: int | None = None
+) -> Path:
+    """Write ``parts`` (``{"actor": state_dict, ...}``) and ``meta`` atomically to root/name;
+    with ``keep``, then remove all but the ``keep`` newest checkpoints (by name)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     final = root / name
@@ -72,6 +76,15 @@ def save_checkpoint(root: str | Path, name: str, parts: dict[str, Any], meta: di
     tmp_link.unlink(missing_ok=True)
     tmp_link.symlink_to(name)
     os.replace(tmp_link, root / "latest")  # atomic: `latest` always names a whole checkpoint
+    if keep is not None:
+        done = sorted(
+            p
+            for p in root.iterdir()
+            if p.is_dir() and not p.is_symlink() and not p.name.startswith(".")
+        )
+        for old in done[: max(len(done) - keep, 0)]:
+            if old != final:
+                shutil.rmtree(old, ignore_errors=True)
     return final
 
 
@@ -94,18 +107,33 @@ def latest_checkpoint(root: str | Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def export_actor(actor: TanhGaussianActor | ResidualActor, out: str | Path, meta: dict) -> Path:
-    """Write the actor alone for deployment: ``actor.safetensors`` + ``policy.json``."""
+def export_actor(actor: TanhGaussianActor, out: str | Path, meta: dict) -> Path:
+    """Write the actor alone for deployment, ``actor.safetensors`` + ``policy.json``, and
+    atomically: into a sibling directory that then replaces ``out`` (a reader, or a crash,
+    never finds half an export)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_file(
-        {k: v.contiguous() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors")
-    )
-    (out / "policy.json").write_text(json.dumps({**meta, "actor": actor.config()}, indent=2))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_file(
+            {k: v.contiguous() for k, v in actor.state_dict().items()},
+            str(tmp / "actor.safetensors"),
+        )
+        (tmp / "policy.json").write_text(json.dumps({**meta, "actor": actor.config()}, indent=2))
+        _fsync_dir(tmp)
+        old = out.with_name(f".{out.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        if out.exists():
+            os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return out
 
 
-def load_actor(path: str | Path) -> tuple[TanhGaussianActor | ResidualActor, dict]:
+def load_actor(path: str | Path) -> tuple[TanhGaussianActor, dict]:
     """Load an exported actor (a directory written by :func:`export_actor`)."""
     path = Path(path)
     meta = json.loads((path / "policy.json").read_text())
@@ -128,30 +156,24 @@ class BestPolicy:
     def __init__(self, out: str | Path):
         self.path = Path(out) / "policy_best"
         self.best: dict | None = None
+        # an export from before a restart keeps its score: a worse one cannot replace it
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            self.best = json.loads((self.path / "policy.json").read_text())["selected_by"]
 
     @staticmethod
     def _key(row: dict) -> tuple[float, float]:
-        return (row["success_rate"], -row.get("mean_length", 0.0))
+        return (row["success_rate"], -(row.get("mean_length") or 0.0))
 
     def offer(self, row: dict, meta: dict, actor=None, weights: bytes | None = None) -> bool:
         """Export ``actor`` (or its safetensors ``weights`` and ``meta["actor"]`` config)
         when the evaluation ``row`` beats the best so far. Returns whether it did."""
         if self.best is not None and self._key(row) <= self._key(self.best):
             return False
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
         selected = {k: row.get(k) for k in ("step", "success_rate", "mean_length", "episodes")}
         meta = {**meta, "selected_by": {**selected, "policy_version": row.get("policy_version")}}
         if actor is None:
             actor = build_actor(meta["actor"])
             actor.load_state_dict(load(weights))
-        export_actor(actor, tmp, meta)
-        old = self.path.with_name(self.path.name + ".old")
-        if self.path.exists():
-            os.replace(self.path, old)
-        os.replace(tmp, self.path)
-        if old.exists():
-            shutil.rmtree(old)
-        self.best = dict(row)
+        export_actor(actor, self.path, meta)
+        self.best = meta["selected_by"]
         return True

@@ -44,15 +44,9 @@ _LN_EPS = 1e-5  # F.layer_norm's and nn.LayerNorm's default
 
 
 def supported(sac: SAC, bc_only: bool = False) -> bool:
-    """Whether this module computes the update's gradients: the ``q`` actor objective, a
-    plain tanh-Gaussian actor (no residual, no IBRL reference), not BC pre-training."""
-    cfg = sac.cfg
-    return (
-        cfg.actor_objective == "q"
-        and not bc_only
-        and sac.reference is None
-        and type(sac.actor) is TanhGaussianActor
-    )
+    """Whether this module computes the update's gradients: every SAC step but BC
+    pre-training (a plain regression, left to autograd)."""
+    return not bc_only and type(sac.actor) is TanhGaussianActor
 
 
 def compute_dtype(sac: SAC) -> torch.dtype:
@@ -237,8 +231,7 @@ def _mlp_backward(net: nn.Sequential, g: Tensor, saved: list) -> dict[Tensor, Te
 
 
 def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
-    """The actor loss of :func:`learners.sac.actor_loss` (``q`` objective: alpha log pi, the
-    critics' mean Q scaled by the BC term's lambda, the BC term on the offline rows) and its
+    """The actor loss of :func:`learners.sac.actor_loss` (alpha log pi, the critics' mean Q scaled by the BC term's lambda, the BC term on the offline rows) and its
     gradients. Returns (loss, log pi, BC MSE, gradients in ``actor.parameters()`` order)."""
     actor, critic, cfg = sac.actor, sac.critic, sac.cfg
     obs = batch.obs
@@ -264,8 +257,6 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones((), device=q.device)
     gq = (-lam / (critic.num_members * n)).expand(critic.num_members, 1, 1)
     _, ga = critic_backward(critic, gq, csaved, slice(x.shape[1] - adim, None))
-    if sac.bc_only_mask is not None:
-        ga = ga.masked_fill(sac.bc_only_mask, 0.0)
 
     glogp = alpha / n
     gu = ga.mul_(1 - a.square()).add_(a * (2 * glogp))

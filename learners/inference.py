@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learners.networks import ResidualActor, TanhGaussianActor, squashed_log_std
+from learners.networks import TanhGaussianActor, squashed_log_std
 
 
 def _view(t: torch.Tensor) -> np.ndarray:
@@ -28,9 +28,7 @@ def _view(t: torch.Tensor) -> np.ndarray:
 
 
 def supports(actor: nn.Module) -> bool:
-    """A plain or residual tanh-Gaussian actor whose tensors are fp32 on the CPU."""
-    if isinstance(actor, ResidualActor):
-        return supports(actor.base) and supports(actor.residual)
+    """A tanh-Gaussian actor whose tensors are fp32 on the CPU."""
     if type(actor) is not TanhGaussianActor:
         return False
     return all(
@@ -93,26 +91,7 @@ class NumpyActor:
         return np.tanh(mean + std * eps)
 
 
-class NumpyResidualActor:
-    """``act`` of a :class:`ResidualActor`: the frozen base's deterministic action plus the
-    scaled residual's, clipped to [-1, 1]."""
-
-    def __init__(self, actor: ResidualActor, rng: np.random.Generator | None = None):
-        self.base = NumpyActor(actor.base)
-        self.residual = NumpyActor(actor.residual, rng)
-        self.scale = float(actor.scale)
-
-    def act(self, obs, deterministic: bool = True) -> np.ndarray:
-        b = self.base.act(obs, deterministic=True)
-        r = self.residual.act(obs, deterministic)
-        return np.clip(b + self.scale * r, -1.0, 1.0)
-
-
 def fast_policy(actor: nn.Module, rng: np.random.Generator | None = None):
     """The numpy form of ``actor`` where :func:`supports` says there is one, else ``actor``
     itself. Either has ``act(obs, deterministic)``."""
-    if not supports(actor):
-        return actor
-    if isinstance(actor, ResidualActor):
-        return NumpyResidualActor(actor, rng)
-    return NumpyActor(actor, rng)
+    return NumpyActor(actor, rng) if supports(actor) else actor

@@ -92,17 +92,7 @@ def set_obs_norm(modules, loc: Tensor, scale: Tensor) -> None:
                 sub.set(loc, scale)
 
 
-class _Acts:
-    """``act``: one numpy observation in, one numpy action out (batch 1, fp32, no autograd)."""
-
-    @torch.no_grad()
-    def act(self, obs, deterministic: bool = True):
-        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-        a = self(x) if deterministic else self.sample(x)[0]
-        return a[0].numpy()
-
-
-class TanhGaussianActor(_Acts, nn.Module):
+class TanhGaussianActor(nn.Module):
     """pi(a|s) = tanh(N(mu(s), sigma(s))): the acting policy, kept apart from the critics.
 
     Args:
@@ -140,13 +130,6 @@ class TanhGaussianActor(_Acts, nn.Module):
         mean, log_std = self._out(obs).chunk(2, dim=-1)
         return mean, squashed_log_std(torch.tanh(log_std))
 
-    @torch.no_grad()
-    def set_std(self, std: float) -> None:
-        """Make the pre-tanh std ``std`` in every state (zero the log-std rows' weights)."""
-        last = self.net[-1]
-        last.weight[self.action_dim :].zero_()
-        last.bias[self.action_dim :].fill_(_log_std_preactivation(std))
-
     def sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Reparameterised sample. Returns (action, log_prob, deterministic action)."""
         mean, log_std = self.dist_params(obs)
@@ -160,6 +143,13 @@ class TanhGaussianActor(_Acts, nn.Module):
         mean, _ = self._out(obs).chunk(2, dim=-1)
         return torch.tanh(mean)
 
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True):
+        """One numpy observation in, one numpy action out (batch 1, fp32, no autograd)."""
+        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        a = self(x) if deterministic else self.sample(x)[0]
+        return a[0].numpy()
+
     def config(self) -> dict:
         return {
             "kind": "tanh_gaussian",
@@ -170,76 +160,10 @@ class TanhGaussianActor(_Acts, nn.Module):
         }
 
 
-def _log_std_preactivation(std: float) -> float:
-    """The pre-tanh output that :meth:`TanhGaussianActor.dist_params` maps to ``std``."""
-    frac = (math.log(std) - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN)
-    return math.atanh(2 * frac - 1)
-
-
-class ResidualActor(_Acts, nn.Module):
-    """pi(s) = clip(base(s) + scale * tanh(N(mu_r(s), sigma_r(s))), -1, 1).
-
-    A frozen base policy (the behaviour-cloned actor) plus a learned correction of bounded size
-    (residual RL: Johannink et al. 2019; Ankile et al. 2025). The correction starts at exactly
-    zero, so fine-tuning starts from the base policy and can never move further than ``scale``
-    from it in any action dimension; exploration noise is bounded the same way. SAC trains it
-    unchanged: ``sample`` and ``forward`` have the actor's signatures, and ``log_prob`` is the
-    residual's (the shift by the base is volume-preserving).
-
-    Args:
-        base: the policy to correct (frozen here).
-        scale: largest correction per action dimension.
-        hidden: hidden sizes of the residual network.
-        init_std: initial std of the residual's pre-tanh Gaussian.
-    """
-
-    def __init__(
-        self,
-        base: TanhGaussianActor,
-        scale: float,
-        hidden: Sequence[int] = (256, 256),
-        init_std: float = 0.5,
-    ):
-        super().__init__()
-        self.base = base.requires_grad_(False)
-        self.scale = scale
-        self.obs_dim, self.action_dim = base.obs_dim, base.action_dim
-        self.residual = TanhGaussianActor(base.obs_dim, base.action_dim, hidden)
-        self.residual.obs_norm.load_state_dict(base.obs_norm.state_dict())  # the base's stats
-        last = self.residual.net[-1]
-        with torch.no_grad():  # the mean rows: a correction of exactly zero
-            last.weight[: self.action_dim].zero_()
-            last.bias[: self.action_dim].zero_()
-        self.residual.set_std(init_std)
-
-    def sample(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        r, logp, r_det = self.residual.sample(obs)
-        with torch.no_grad():
-            b = self.base(obs)
-        return (b + self.scale * r).clamp(-1, 1), logp, (b + self.scale * r_det).clamp(-1, 1)
-
-    def forward(self, obs: Tensor) -> Tensor:
-        with torch.no_grad():
-            b = self.base(obs)
-        return (b + self.scale * self.residual(obs)).clamp(-1, 1)
-
-    def config(self) -> dict:
-        return {
-            "kind": "residual",
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "scale": self.scale,
-            "base": self.base.config(),
-            "residual": self.residual.config(),
-        }
-
-
-def build_actor(config: dict) -> TanhGaussianActor | ResidualActor:
+def build_actor(config: dict) -> TanhGaussianActor:
     """An (untrained) actor of the shape ``config`` (from ``actor.config()``) describes."""
-    if config.get("kind", "tanh_gaussian") == "residual":
-        base = build_actor(config["base"])
-        r = config["residual"]
-        return ResidualActor(base, config["scale"], r["hidden"])
+    if config.get("kind", "tanh_gaussian") != "tanh_gaussian":
+        raise ValueError(f"unknown actor kind {config.get('kind')!r}")
     return TanhGaussianActor(
         config["obs_dim"], config["action_dim"], config["hidden"], config["layer_norm"]
     )

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 
 
 def _evals(path: str | Path) -> list[dict]:
-    from learners.trainer import read_metrics
+    from learners.metrics import read_metrics
 
     return [r for r in read_metrics(path) if r["kind"] == "eval"]
 

@@ -69,6 +69,13 @@ class LogReader:
         return json.loads(raw) if raw else None
 
 
+def spec_setting(spec: dict | None, key: str, default=None):
+    """A top-level setting (``task``, ``reward``) of a job config stored in a log; logs
+    written before 2026-12-17 kept them under ``train``."""
+    spec = spec or {}
+    return spec.get(key, spec.get("train", {}).get(key, default))
+
+
 class LogFiles:
     """One job's files (the recorder numbers rotated files: name order is time order).
 

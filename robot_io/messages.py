@@ -23,6 +23,8 @@ from typing import Any, ClassVar, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from robot_io.transitions import Transitions
+
 WIRE_VERSION = 1
 
 
@@ -120,6 +122,17 @@ class TransitionBatch(Message):
     @property
     def n(self) -> int:
         return len(self.reward)
+
+    def transitions(self, start: int = 0) -> Transitions:
+        """Rows ``start ..`` as numpy columns (``episode_index`` = the actor's episode)."""
+        f32, sl = np.float32, slice(start, None)
+        return Transitions(
+            obs=np.asarray(self.obs[sl], f32), action=np.asarray(self.action[sl], f32),
+            reward=np.asarray(self.reward[sl], f32), next_obs=np.asarray(self.next_obs[sl], f32),
+            done=np.asarray(self.terminated[sl], f32),
+            is_intervention=np.asarray(self.is_intervention[sl], f32),
+            episode_index=np.asarray(self.episode[sl], np.int64),
+        )  # fmt: skip
 
 
 class PolicyWeights(Message):

@@ -37,7 +37,8 @@ from pathlib import Path
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from robot_io.link import Keys, Presence
+from robot_io.link import Keys
+from robot_io.liveness import Presence
 from robot_io.messages import (
     ActionCommand,
     CameraImage,
@@ -201,8 +202,7 @@ class Recorder:
         self._stop = threading.Event()
         self._error: BaseException | None = None
         self._session, self._capacity = session, capacity
-        self.listening = True  # False: the writer thread undeclares the subscriber (toggle_s)
-        self._sub = self._subscribe()
+        self._sub: zenoh.Subscriber | None = self._subscribe()
         self._thread = threading.Thread(target=self._loop, name="mcap-writer", daemon=True)
         self._thread.start()
         self.presence = Presence(session, keys, "recorder", 0, counters=self.counters)
@@ -261,13 +261,6 @@ class Recorder:
                 self.drain()
                 if stopping:
                     break
-                if self.listening != (self._sub is not None):  # only this thread uses it
-                    if self.listening:
-                        self._sub = self._subscribe()
-                    else:
-                        sub, self._sub = self._sub, None
-                        sub.undeclare()
-                    self.counters["toggles"] += 1
                 if time.monotonic() - last_flush >= self.flush_every_s:
                     self.sink.flush()
                     self.counters["flushes"] += 1
@@ -278,22 +271,14 @@ class Recorder:
         finally:
             self.sink.close()
 
-    def run(self, stop: threading.Event, toggle_s: float | None = None) -> None:
-        """Until ``stop``. ``toggle_s`` (benchmarks only): listen in alternate windows of
-        that many seconds of the wall clock (even ``time.time() // toggle_s``) and not in the
-        others, so that one run measures the recorder's cost, window against window
-        (``benchmarks.link``)."""
+    def run(self, stop: threading.Event) -> None:
+        """Until ``stop``."""
         self.presence.beat("running")
         while not stop.is_set():
             if not self._thread.is_alive():
                 raise RuntimeError(f"MCAP writer thread died: {self._error!r}")
             self.presence.beat()
-            wait = 0.1
-            if toggle_s:
-                now = time.time()
-                self.listening = int(now // toggle_s) % 2 == 0
-                wait = min(wait, toggle_s - now % toggle_s + 1e-3)
-            stop.wait(wait)
+            stop.wait(0.1)
 
     def close(self) -> list[Path]:
         """Write what has arrived, close the files, then stop listening."""
@@ -323,7 +308,6 @@ def main(
     out_dir: str,
     metadata: dict | None = None,
     peer: bool = False,
-    toggle_s: float | None = None,
     **kw,
 ) -> None:
     from robot_io.link import open_session
@@ -333,7 +317,7 @@ def main(
     session = open_session(connect, peer=peer)
     rec = Recorder(session, Keys(job), out_dir, metadata, **kw)
     try:
-        rec.run(stop, toggle_s)
+        rec.run(stop)
     finally:
         rec.close()
         session.close()

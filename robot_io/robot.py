@@ -30,7 +30,8 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from robot_io.link import ChannelInbox, Inbox, Keys, Presence, decode_counted, hot_inbox
+from robot_io.link import ChannelInbox, Inbox, Keys, decode_counted, hot_inbox
+from robot_io.liveness import Presence
 from robot_io.messages import (
     ActionCommand,
     CameraImage,

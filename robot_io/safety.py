@@ -13,9 +13,9 @@ Every intervention is counted (``safety.*`` counters) and reported as actor metr
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from robot_io.tasks import TaskSpec
 
@@ -29,16 +29,22 @@ WORKSPACES: dict[str, tuple[tuple[float, float, float], tuple[float, float, floa
 }
 
 
-@dataclass
-class SafetyConfig:
+class SafetyConfig(BaseModel):
+    """The safety layer of a job's actors (``"actor": {"safety": {...}}``)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
     workspace_low: tuple[float, float, float] | None = None
-    """Lower corner of the end-effector box; None: the task's entry in ``WORKSPACES``."""
+    """Lower corner of the end-effector box (m, world frame); None: the task's entry in
+    ``WORKSPACES``."""
     workspace_high: tuple[float, float, float] | None = None
-    max_action: float = 1.0
+    """Upper corner of the end-effector box; None: the task's entry in ``WORKSPACES``."""
+    max_action: float = Field(1.0, gt=0, le=1)
     """Per-step limit on every action dimension (the action space is [-1, 1])."""
-    pos_scale: float = 0.05
+    pos_scale: float = Field(0.05, gt=0, le=1)
     """Metres per unit of position action (robosuite OSC_POSE ``output_max``)."""
     enabled: bool = True
+    """False: commands pass unchecked (only for a robot that enforces its own limits)."""
 
 
 class SafetyLayer:

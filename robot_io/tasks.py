@@ -33,6 +33,14 @@ def train_seed_base(seed: int, actor: int = 0) -> int:
     return TRAIN_SEED_OFFSET + seed * 1_000_003 + actor * 100_000
 
 
+def task_reward(mode: RewardMode, success: bool, dense: float) -> float:
+    """The reward of one step, the one place it is computed: ``sparse`` is 1 on success
+    (HIL-SERL's reward classifier), ``dense`` robosuite's staged reward. The robot's env step
+    and a human's episode label (the actor) both come here, and so does a demo dataset's
+    reward when it is recomputed from ``next.success``."""
+    return float(success) if mode == "sparse" else float(dense)
+
+
 # Offscreen rendering (cameras) without a display.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -361,7 +369,7 @@ class TaskEnv:
         self._t += 1
         self._raw = raw
         success = bool(self.env._check_success())
-        reward = float(success) if self.reward_mode == "sparse" else float(dense)
+        reward = task_reward(self.reward_mode, success, dense)
         terminated = success and self.terminate_on_success
         truncated = (not terminated) and self._t >= self.spec.horizon
         return StepResult(self._flatten(raw), reward, terminated, truncated, success, float(dense))

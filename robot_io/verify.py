@@ -17,7 +17,7 @@ from itertools import pairwise
 
 import numpy as np
 
-from robot_io.logs import LogFiles
+from robot_io.logs import LogFiles, spec_setting
 from robot_io.messages import DecodeError, Observation, decode
 
 
@@ -74,11 +74,10 @@ def verify_logs(paths, task: str | None = None, reward: str | None = None) -> Ve
 
     report = VerifyReport(files=[str(p) for p in paths], task=task or "")
     episodes, job_spec = _episodes(paths, report)
-    train = job_spec.get("train", {})
-    report.task = report.task or train.get("task", "")
+    report.task = report.task or spec_setting(job_spec, "task", "")
     if not report.task:
         raise ValueError("the log names no task (no job spec in its metadata): pass a task")
-    env = make_env(report.task, reward=reward or train.get("reward", "sparse"))
+    env = make_env(report.task, reward=reward or spec_setting(job_spec, "reward", "sparse"))
     try:
         for (robot, episode), obs in episodes.items():
             report.episodes.append(_check(env, robot, episode, obs))

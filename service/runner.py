@@ -22,184 +22,48 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from learners.bc import BCConfig
-from learners.sac import SACConfig
-from learners.trainer import MetricsLog, TrainConfig, steps_to_threshold
+from learners.config import JobConfig
+from learners.evaluation import steps_to_threshold
+from learners.metrics import MetricsLog
 from robot_io import cpus
-from robot_io.actor import ActorConfig
-from robot_io.cpus import PLACEMENTS, Placement
-from robot_io.human import HumanConfig
-from robot_io.link import Inbox, Keys, LivenessMonitor, free_port, is_loopback, open_router
+from robot_io.cpus import Placement
+from robot_io.link import Inbox, Keys, free_port, is_loopback, open_router
+from robot_io.liveness import LivenessMonitor
 from robot_io.messages import Metrics
-from robot_io.safety import SafetyConfig
-
-
-@dataclass
-class JobSpec:
-    """Everything one job's processes need; written to ``RUN_DIR/job.json``."""
-
-    job: str
-    train: TrainConfig
-    actor: ActorConfig
-    pacing: str = "lockstep"
-    num_actors: int = 1
-    publish_every: int = 50
-    flush_every_s: float = 2.0
-    interventions: str = "none"
-    """"scripted": a simulated human (``robot_io.human``) supervises each robot. A person's
-    teleop client can take over any job, whatever this says."""
-    human: HumanConfig = field(default_factory=HumanConfig)
-    camera_hz: float = 0.0
-    """Camera frames per second from each robot (for the teleop page and the log)."""
-    link: str = "peer"
-    """"peer": robots and actors open zenoh peer sessions and talk directly, one hop
-    instead of two through the router, when the router is on this machine (elsewhere they
-    stay its clients). "client": everything goes through the router."""
-    cpu_latency_us: int | None = 0
-    """The CPU wake-up latency (microseconds) that the robot and actor processes ask the
-    kernel for while they run (Linux PM QoS, :mod:`robot_io.latency`). 0 keeps idle CPUs
-    polling, so a process that waited for the other one resumes at full speed. None makes
-    no request. Without write access to /dev/cpu_dma_latency the processes run without it
-    and their log says so."""
-    cpu_placement: str = "auto"
-    """"isolate": each robot's control loop runs alone on a core of its own and every other
-    thread of the job (actors, learner, recorder, zenoh's threads, the runner's router)
-    shares the remaining cores, where the machine has at least robots + 1 cores. "auto":
-    the same where it has robots + 2, so the learner does not share a single core with the
-    actors. "none": the scheduler places every thread. See :mod:`robot_io.cpus`. The runner
-    logs a ``cpu_placement`` event either way: where each thread went, or why nothing was
-    placed."""
-
-    def __post_init__(self) -> None:
-        if self.pacing not in ("lockstep", "realtime"):
-            raise ValueError(f"pacing must be lockstep or realtime, not {self.pacing!r}")
-        if self.interventions not in ("none", "scripted"):
-            raise ValueError(f"interventions must be none or scripted, not {self.interventions!r}")
-        if self.num_actors < 1:
-            raise ValueError(f"num_actors must be >= 1, not {self.num_actors}")
-        if self.link not in ("client", "peer"):
-            raise ValueError(f"link must be client or peer, not {self.link!r}")
-        if self.cpu_latency_us is not None and self.cpu_latency_us < 0:
-            raise ValueError(f"cpu_latency_us must be >= 0 or null, not {self.cpu_latency_us}")
-        if self.cpu_placement not in PLACEMENTS:
-            raise ValueError(
-                f"cpu_placement must be one of {', '.join(PLACEMENTS)}, not {self.cpu_placement!r}"
-            )
-
-    def to_dict(self) -> dict:
-        return {
-            "job": self.job,
-            "train": self.train.to_dict(),
-            "actor": asdict(self.actor),
-            "pacing": self.pacing,
-            "num_actors": self.num_actors,
-            "publish_every": self.publish_every,
-            "flush_every_s": self.flush_every_s,
-            "interventions": self.interventions,
-            "human": asdict(self.human),
-            "camera_hz": self.camera_hz,
-            "link": self.link,
-            "cpu_latency_us": self.cpu_latency_us,
-            "cpu_placement": self.cpu_placement,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> JobSpec:
-        d = dict(d)
-        a = dict(d.pop("actor"))
-        a["safety"] = SafetyConfig(**a.get("safety", {}))
-        human = HumanConfig(**d.pop("human", {}))
-        train = TrainConfig.from_dict(d.pop("train"))
-        return cls(train=train, actor=ActorConfig(**a), human=human, **d)
-
-    @classmethod
-    def load(cls, path: str | Path) -> JobSpec:
-        return cls.from_dict(json.loads(Path(path).read_text()))
-
-    def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
 
 
 def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
 
-SPEC_KEYS = tuple(f.name for f in fields(JobSpec) if f.name not in ("job", "train", "actor"))
-"""The :class:`JobSpec` fields that an override dict may set beside the configs."""
-
-
-def build_spec(
-    job: str,
-    *,
-    task: str,
-    steps: int,
-    seed: int,
-    eval_every: int,
-    eval_episodes: int,
-    final_eval_episodes: int,
-    demos: list[str] | tuple[str, ...] = (),
-    overrides: dict | None = None,
-    **spec_kw,
-) -> JobSpec:
-    """A job whose learner and actor share what both need to agree on: the task, the
-    env-step budget, the seed and the evaluation schedule (the actor evaluates at the start
-    whenever it evaluates at all).
-
-    ``overrides`` has the form of ``hilserve run --config``: :class:`TrainConfig` keys at
-    the top, ``"sac"`` (:class:`SACConfig` keys), ``"actor"`` (:class:`ActorConfig` keys,
-    ``"safety"`` among them), ``"human"`` and the other :data:`SPEC_KEYS`. ``spec_kw`` sets
-    JobSpec fields too (``pacing``, ``interventions``, ...) and loses to ``overrides``.
-    An unknown key, or one of the shared settings among the overrides, raises ValueError
-    naming it."""
-    over = dict(overrides or {})
-    actor_over = dict(over.pop("actor", {}))
-    extra = {**spec_kw, **{k: over.pop(k) for k in SPEC_KEYS if k in over}}
-    if isinstance(extra.get("human"), dict):
-        extra["human"] = HumanConfig(**known_keys(HumanConfig, extra["human"], "human."))
-    common = {
-        "task": task, "steps": steps, "seed": seed, "eval_every": eval_every,
-        "eval_episodes": eval_episodes, "final_eval_episodes": final_eval_episodes,
-    }  # fmt: skip
-    for where, d in (("", over), ("actor.", actor_over)):
-        for k in common.keys() & d.keys():
-            raise ValueError(f"{where + k!r} cannot be overridden: learner and actor share it")
-    known_keys(SACConfig, over.get("sac", {}), "sac.")
-    known_keys(BCConfig, over.get("bc", {}), "bc.")
-    train = TrainConfig.from_dict(known_keys(TrainConfig, {**common, "demos": list(demos), **over}))
-    safety = SafetyConfig(**known_keys(SafetyConfig, actor_over.pop("safety", {}), "actor.safety."))
-    actor_kw = {**common, "eval_at_start": eval_episodes > 0, **actor_over, "safety": safety}
-    actor = ActorConfig(**known_keys(ActorConfig, actor_kw, "actor."))
-    return JobSpec(job=job, train=train, actor=actor, **extra)
-
-
-def known_keys(cls, values: dict, where: str = "") -> dict:
-    """``values``, once each of its keys is a field of ``cls`` (a ValueError names one that
-    is not, as ``where`` + key)."""
-    names = {f.name for f in fields(cls)}
-    for k in values:
-        if k not in names:
-            raise ValueError(f"unknown key {where + k!r} (known: {', '.join(sorted(names))})")
-    return values
-
-
-def placement(spec: JobSpec, connect: str) -> Placement | None:
+def placement(cfg: JobConfig, connect: str) -> Placement | None:
     """Where the job's threads run (:mod:`robot_io.cpus`), for processes on this machine;
     None: the scheduler decides."""
-    if spec.cpu_placement == "none" or not is_loopback(connect):
+    if cfg.cpu_placement == "none" or not is_loopback(connect):
         return None
-    return cpus.plan(spec.num_actors, shared_min=cpus.SHARED_MIN[spec.cpu_placement])
+    return cpus.plan(cfg.num_actors, shared_min=cpus.SHARED_MIN[cfg.cpu_placement])
+
+
+COMMAND = [sys.executable, "-m", "service.cli"]
+"""How the runner starts a role's process (``hilserve <role> ...`` in a fresh interpreter)."""
 
 
 def role_commands(
-    spec_path: Path, spec: JobSpec, connect: str, run_dir: Path, place: Placement | None = None
+    job: str,
+    spec_path: Path,
+    spec: JobConfig,
+    connect: str,
+    run_dir: Path,
+    place: Placement | None = None,
+    base: list[str] = COMMAND,
 ) -> dict:
     """The argv of every process of a job, by name (``robot/0``, ``actor/0``...); with
-    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``."""
-    base = [sys.executable, "-m", "service.cli"]
-    common = ["--job", spec.job, "--connect", connect]
+    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``. ``base`` is the
+    command each argv starts with."""
+    common = ["--job", job, "--connect", connect]
     cmds = {
         "recorder/0": [
             *base,
@@ -214,8 +78,8 @@ def role_commands(
     }
     for i in range(spec.num_actors):
         cmds[f"robot/{i}"] = [
-            *base, "robot", *common, "--task", spec.train.task, "--index", str(i),
-            "--pacing", spec.pacing, "--reward", spec.train.reward,
+            *base, "robot", *common, "--task", spec.task, "--index", str(i),
+            "--pacing", spec.pacing, "--reward", spec.reward,
             "--camera-hz", str(spec.camera_hz),
         ]  # fmt: skip
         us = -1 if spec.cpu_latency_us is None else spec.cpu_latency_us
@@ -247,9 +111,15 @@ class RunResult:
 
 
 class JobRunner:
+    """One job's processes on this machine, watched until the actors are done."""
+
+    command: list[str] = COMMAND
+    """What each role's argv starts with (a benchmark harness may start them otherwise)."""
+
     def __init__(
         self,
-        spec: JobSpec,
+        job: str,
+        spec: JobConfig,
         run_dir: str | Path,
         port: int | None = None,
         progress: bool = True,
@@ -268,7 +138,12 @@ class JobRunner:
         from the runner's thread on state changes and progress. ``allow_placement`` False:
         place no threads, whatever the spec says (the service: another job holds the
         isolated cores)."""
-        self.spec = spec
+        if spec.learner.algo != "sac":
+            raise ValueError(
+                f"learner.algo {spec.learner.algo!r} trains offline: run it with "
+                "`hilserve train`; jobs over the link learn with sac"
+            )
+        self.job, self.spec = job, spec
         self.allow_placement = allow_placement
         self._router_given = router
         self.max_restarts = max_restarts
@@ -283,7 +158,7 @@ class JobRunner:
         self.progress = progress
         self.hang_after_s = hang_after_s
         self.start_timeout_s = start_timeout_s
-        self.keys = Keys(spec.job)
+        self.keys = Keys(job)
         self.procs: dict[str, subprocess.Popen] = {}
         self.events: list[dict] = []
         self.evals: list[dict] = []
@@ -293,7 +168,7 @@ class JobRunner:
     def event(self, what: str, **info) -> None:
         row = {"time": time.time(), "event": what, **info}
         self.events.append(row)
-        self.log.write("event", info.get("step", 0), event=what, **info)
+        self.log.write("event", info.get("step", 0), **{**info, "event": what})
         if self.progress:
             print(f"[hilserve run] {what} {json.dumps(info)}", file=sys.stderr, flush=True)
 
@@ -373,12 +248,15 @@ class JobRunner:
         self.metrics_in = Inbox(self.router, f"{self.keys.root}/metrics/**", Metrics)
         spec_path = self.dir / "job.json"
         self.spec.save(spec_path)
+        (self.dir / "job_id").write_text(self.job)
         t0 = time.time()
         bar = None
         reason: str | None = None
         try:
             self._note_placement()
-            cmds = role_commands(spec_path, self.spec, self.endpoint, self.dir, self.place)
+            cmds = role_commands(
+                self.job, spec_path, self.spec, self.endpoint, self.dir, self.place, self.command
+            )
             self.cmds = cmds
             for name, argv in cmds.items():
                 self._spawn(name, argv)
@@ -388,7 +266,7 @@ class JobRunner:
             if self.progress:
                 from tqdm import tqdm
 
-                bar = tqdm(total=self.spec.actor.steps * self.spec.num_actors, unit="step")
+                bar = tqdm(total=self.spec.steps * self.spec.num_actors, unit="step")
             reason = self._watch(bar)
         except KeyboardInterrupt:
             reason = "interrupted (Ctrl-C)"
@@ -414,7 +292,8 @@ class JobRunner:
 
     def _drain_metrics(self, bar) -> None:
         for m in self.metrics_in.drain():
-            self.log.write(m.row, m.step, role=m.role, index=m.index, **m.values)
+            # the row's own fields win over values of the same name (a sender cannot forge them)
+            self.log.write(m.row, m.step, **{**m.values, "role": m.role, "index": m.index})
             if m.role == "actor" and m.row == "eval":
                 self.evals.append({"step": m.step, **m.values})
             if m.role == "actor" and m.row == "episode":
@@ -488,7 +367,7 @@ class JobRunner:
     def _summary(self, reason: str | None, wall: float) -> dict:
         learner = self.last_heartbeats.get("learner/0", {}).get("counters", {})
         summary = {
-            "job": self.spec.job,
+            "job": self.job,
             "restarts": self.restarts,
             "ok": reason is None,
             "reason": reason,
@@ -510,7 +389,7 @@ class JobRunner:
             plot_learning_curve(
                 self.dir / "metrics.jsonl",
                 self.dir / "learning_curve.png",
-                title=f"{self.spec.job}: sac over the link on {self.spec.train.task}",
+                title=f"{self.job}: sac over the link on {self.spec.task}",
             )
         except Exception as e:  # a plot must not hide the run's result
             summary["plot_error"] = repr(e)

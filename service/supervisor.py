@@ -18,27 +18,11 @@ import threading
 import time
 from pathlib import Path
 
+from learners.config import JobConfig
 from robot_io.link import open_router
-from service.runner import JobRunner, JobSpec, build_spec
+from service.runner import JobRunner
 from service.settings import Settings
 from service.store import JobState, Store
-
-
-def spec_to_runner(
-    job_id: str, spec: dict, dataset_paths: list[str], warm_logs: list[str] | None = None
-) -> JobSpec:
-    """The REST job spec (``JobSpecIn`` as a dict) as the runner's :class:`JobSpec`."""
-    ev, learner = spec["eval"], spec["learner"]
-    over = {**learner["train"], "sac": learner["sac"], "warm_start": warm_logs or [],
-            "reward": spec["reward"]}  # fmt: skip
-    over |= {k: spec[k] for k in ("human", "camera_hz", "link", "cpu_latency_us",
-                                  "cpu_placement") if k in spec}  # fmt: skip
-    return build_spec(
-        job_id, task=spec["task"], steps=spec["steps"], seed=spec["seed"],
-        eval_every=ev["every"], eval_episodes=ev["episodes"],
-        final_eval_episodes=ev["final_episodes"], demos=dataset_paths, overrides=over,
-        pacing=spec["pacing"], num_actors=spec["num_actors"], interventions=spec["interventions"],
-    )  # fmt: skip
 
 
 def _kill_leftovers(run_dir: Path, job_id: str) -> int:
@@ -159,7 +143,10 @@ class Supervisor:
                                       reason=f"warm_start job {src} has no logs any more")  # fmt: skip
                 return
             logs += [str(f) for f in found]
-        spec = spec_to_runner(job.id, job.spec, paths, logs)
+        # the run's job.json names the data by path: the processes read files, not the store
+        spec = JobConfig.model_validate(job.spec).model_copy(
+            update={"datasets": paths, "warm_start": logs}
+        )
         self.store.update_job(job.id, state=JobState.starting, started_at=time.time())
 
         def on_update(kind: str, **info) -> None:
@@ -175,7 +162,7 @@ class Supervisor:
         if allow and spec.cpu_placement != "none":
             self._placed = job.id
         runner = JobRunner(
-            spec, job.run_dir, progress=False, router=self.router, endpoint=self.endpoint,
+            job.id, spec, job.run_dir, progress=False, router=self.router, endpoint=self.endpoint,
             max_restarts=self.settings.max_restarts, on_update=on_update,
             allow_placement=allow,
         )  # fmt: skip

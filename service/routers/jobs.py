@@ -14,7 +14,8 @@ from pathlib import Path
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
-from service.schemas import DatasetOut, ExportIn, JobOut, JobPage, JobSpecIn, job_out
+from learners.config import JobConfig
+from service.schemas import DatasetOut, ExportIn, JobOut, JobPage, job_out
 from service.store import ACTIVE, FINISHED, JobState
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -43,8 +44,14 @@ def _metrics(run_dir: str, since: float | None = None) -> list[dict]:
 
 
 @router.post("", status_code=201, response_model=JobOut)
-def submit(spec: JobSpecIn, request: Request) -> JobOut:
+def submit(spec: JobConfig, request: Request) -> JobOut:
     store = request.app.state.store
+    if spec.learner.algo != "sac":
+        raise HTTPException(
+            422,
+            f"learner.algo: {spec.learner.algo!r} trains offline (`hilserve train`); "
+            "jobs on the service learn with sac",
+        )
     for ds_id in spec.datasets:
         ds = store.get_dataset(ds_id)
         if ds is None:
@@ -69,7 +76,7 @@ def submit(spec: JobSpecIn, request: Request) -> JobOut:
     job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     run_dir = request.app.state.settings.jobs_dir / job_id
     run_dir.mkdir(parents=True)
-    job = store.add_job(job_id, spec.model_dump(), str(run_dir))
+    job = store.add_job(job_id, spec.model_dump(mode="json"), str(run_dir))
     request.app.state.supervisor.wake()
     return job_out(job)
 

@@ -2,18 +2,22 @@ import numpy as np
 import pytest
 import torch
 
-from learners.buffer import MixedSampler, ReplayBuffer, add_transition
+from learners.buffer import MixedSampler, ReplayBuffer
+from robot_io.transitions import Transitions
 
 
 def _fill(buf, start, n, obs_dim=3, act_dim=2, intervention=False):
     obs = np.arange(start, start + n, dtype=np.float32)[:, None].repeat(obs_dim, 1)
-    buf.extend(
-        obs,
-        np.zeros((n, act_dim)),
-        np.arange(start, start + n),
-        obs + 1,
-        np.zeros(n),
-        np.full(n, intervention),
+    buf.add_batch(
+        Transitions(
+            obs=obs,
+            action=np.zeros((n, act_dim), np.float32),
+            reward=np.arange(start, start + n, dtype=np.float32),
+            next_obs=obs + 1,
+            done=np.zeros(n, np.float32),
+            is_intervention=np.full(n, intervention, np.float32),
+            episode_index=np.zeros(n, np.int64),
+        )
     )
 
 
@@ -61,16 +65,6 @@ def test_mixed_sampler_falls_back_to_the_nonempty_buffer():
         MixedSampler(ReplayBuffer(4, 3, 2), ReplayBuffer(4, 3, 2)).sample()
 
 
-def test_interventions_go_to_both_buffers():
-    online, offline = ReplayBuffer(10, 3, 2), ReplayBuffer(10, 3, 2)
-    o = np.ones(3, np.float32)
-    add_transition(online, offline, o, np.zeros(2), 0.0, o, 0.0, is_intervention=False)
-    assert (len(online), len(offline)) == (1, 0)
-    add_transition(online, offline, o, np.zeros(2), 1.0, o, 1.0, is_intervention=True)
-    assert (len(online), len(offline)) == (2, 1)
-    assert offline.sample(4).is_intervention.all()
-
-
 def test_state_dict_round_trip():
     a, b = ReplayBuffer(8, 3, 2), ReplayBuffer(8, 3, 2)
     _fill(a, 0, 11)
@@ -79,24 +73,9 @@ def test_state_dict_round_trip():
     torch.testing.assert_close(a.storage, b.storage)
 
 
-def test_success_replay_keeps_successful_episodes_whole():
-    """Interleaved episodes of two actors: the one that ends terminally (success) lands in the
-    offline buffer with all its steps in order; the one cut by the horizon never does."""
-    from learners.buffer import SuccessReplay
-
-    offline = ReplayBuffer(100, 3, 2)
-    replay = SuccessReplay(offline)
-    z = np.zeros(2, dtype=np.float32)
-
-    def obs(v):
-        return np.full(3, v, dtype=np.float32)
-
-    for t in range(3):
-        replay.add(("a", 0), obs(t), z, 0.0, obs(t + 1), False, False, False)
-        replay.add(("b", 0), obs(10 + t), z, 0.0, obs(11 + t), False, t == 2, False)
-        assert len(offline) == 0
-    replay.add(("a", 0), obs(3), z, 1.0, obs(4), True, False, False)
-    assert len(offline) == 4 and replay.episodes == 1 and not replay.pending
-    rows = offline.storage[:4]
-    assert rows[:, 0].tolist() == [0, 1, 2, 3]  # obs, in order
-    assert rows[:, offline.layout.reward].tolist() == [0.0, 0.0, 0.0, 1.0]
+def test_a_transition_batch_selects_rows_by_mask():
+    buf = ReplayBuffer(10, 3, 2)
+    _fill(buf, 0, 4)
+    tr = Transitions(*(buf.storage[:4, :3].numpy(),) * 7)  # any columns of 4 rows
+    part = tr[np.array([True, False, True, False])]
+    assert len(part) == 2 and part.obs[:, 0].tolist() == [0.0, 2.0]

@@ -9,8 +9,8 @@ from learners.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from learners.learner import actor_bytes
 from learners.networks import TanhGaussianActor
-from learners.process import actor_bytes
 from learners.sac import SAC, SACConfig
 from tests.learners.test_sac import ACT, OBS, _sampler
 
@@ -107,23 +107,6 @@ def test_exported_actor_carries_its_observation_standardisation(tmp_path):
     assert torch.equal(fresh.obs_norm.scale, torch.ones(OBS))
 
 
-def test_residual_actor_checkpoint_and_export_round_trip(tmp_path):
-    torch.manual_seed(0)
-    sac = SAC(OBS, ACT, SACConfig(residual_scale=0.3))
-    sampler = _sampler()
-    sac.update([sampler.sample()], bc_only=True)
-    sac.start_residual()
-    sac.update(sampler.sample)
-    save_checkpoint(tmp_path, "s", sac.state_dicts(), {"step": 1})
-    fresh = SAC(OBS, ACT, SACConfig(residual_scale=0.3))
-    fresh.load_state_dicts(load_checkpoint(tmp_path / "s"))
-    export_actor(sac.actor, tmp_path / "policy", {})
-    exported, _ = load_actor(tmp_path / "policy")
-    o = np.random.default_rng(1).normal(size=OBS).astype(np.float32)
-    np.testing.assert_array_equal(fresh.actor.act(o), sac.actor.act(o))
-    np.testing.assert_array_equal(exported.act(o), sac.actor.act(o))
-
-
 def test_best_policy_keeps_the_best_evaluation_and_replaces_it_atomically(tmp_path):
     torch.manual_seed(0)
     actors = [TanhGaussianActor(OBS, ACT, (16, 16)) for _ in range(4)]
@@ -148,3 +131,17 @@ def test_best_policy_keeps_the_best_evaluation_and_replaces_it_atomically(tmp_pa
     loaded, _ = load_actor(tmp_path / "policy_best")
     assert torch.equal(loaded(obs), actors[1](obs))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy_best"]
+    # a restart keeps the score: a policy worse than the exported one does not replace it
+    again = BestPolicy(tmp_path)
+    assert again.best["success_rate"] == 0.9
+    worse = {"step": 10, "success_rate": 0.8, "mean_length": 20.0, "episodes": 10}
+    assert not again.offer(worse, {"task": "t"}, actor=actors[0])
+
+
+def test_only_the_newest_checkpoints_are_kept(tmp_path):
+    sac, _ = _trained(updates=1)
+    for step in range(1, 5):
+        save_checkpoint(tmp_path, f"step_{step:08d}", sac.state_dicts(), {"step": step}, keep=2)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["latest", "step_00000003", "step_00000004"]
+    assert latest_checkpoint(tmp_path).name == "step_00000004"

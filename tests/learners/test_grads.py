@@ -2,7 +2,6 @@
 against ``Optimizer.step``."""
 
 import copy
-import dataclasses
 
 import pytest
 import torch
@@ -17,7 +16,7 @@ OBS, ACT, B = 12, 7, 64
 CONFIGS = {
     "default (LayerNorm critics, BC term)": SACConfig(),
     "SB3 nets (no LayerNorm, no BC)": SACConfig(layer_norm=False, bc_alpha=0.0),
-    "actor LayerNorm, gripper BC-only": SACConfig(actor_layer_norm=True, bc_only_dims=(6,)),
+    "actor LayerNorm": SACConfig(actor_layer_norm=True),
     "5 critics, subset 2, entropy backup": SACConfig(
         num_critics=5, critic_subset=2, backup_entropy=True
     ),
@@ -92,7 +91,7 @@ def test_explicit_and_autograd_updates_agree_over_many_steps():
     cfg = CONFIGS["default (LayerNorm critics, BC term)"]
     a = _sac(cfg)
     b = copy.deepcopy(a)
-    b.cfg = dataclasses.replace(cfg, explicit_grads=False)
+    b.cfg = cfg.model_copy(update={"explicit_grads": False})
     assert a._explicit() and not b._explicit()
     for step in range(20):
         batch = _batch(B // 2, seed=100 + step)
@@ -113,7 +112,7 @@ def test_explicit_and_autograd_updates_agree_over_many_steps():
 @pytest.mark.parametrize("name", CONFIGS)
 def test_bf16_gradients_match_autograd_under_autocast(name):
     """bf16 hidden layers, fp32 output layers, fp32 gradients: as autocast computes them."""
-    sac = _sac(dataclasses.replace(CONFIGS[name], precision="bf16"))
+    sac = _sac(CONFIGS[name].model_copy(update={"precision": "bf16"}))
     batch = _batch(B // 2)
     with torch.no_grad(), sac._autocast():
         target = td_target(sac, batch).float()
@@ -134,32 +133,17 @@ def test_bf16_gradients_match_autograd_under_autocast(name):
         got = grads.actor_grads(sac, batch)[3]
     _close(got, want, rtol=3e-2)
     # bf16 is not fp32: the same gradients in fp32 differ by more than rounding noise
-    sac.cfg = dataclasses.replace(sac.cfg, precision="fp32")
+    sac.cfg = sac.cfg.model_copy(update={"precision": "fp32"})
     torch.manual_seed(7)
     with torch.no_grad():
         fp32 = grads.actor_grads(sac, batch)[3]
     assert any(not torch.equal(a, b) for a, b in zip(got, fp32, strict=True))
 
 
-@pytest.mark.parametrize(
-    "cfg",
-    [
-        SACConfig(actor_objective="awr"),
-        SACConfig(explicit_grads=False),
-    ],
-)
-def test_configurations_outside_the_hand_written_gradients_take_autograd(cfg):
-    assert not _sac(cfg)._explicit()
-
-
-def test_bc_pretraining_residual_and_proposal_take_autograd():
-    sac = _sac(SACConfig(residual_scale=0.2))
+def test_autograd_when_asked_and_for_bc_pretraining():
+    assert not _sac(SACConfig(explicit_grads=False))._explicit()
+    sac = _sac(SACConfig())
     assert sac._explicit() and not sac._explicit(bc_only=True)
-    sac.freeze_reference()
-    assert not sac._explicit()
-    sac = _sac(SACConfig(residual_scale=0.2))
-    sac.start_residual()
-    assert not sac._explicit()
 
 
 def test_adam_step_is_bit_identical_to_optimizer_step_and_survives_a_reload():
@@ -199,7 +183,7 @@ def test_gradient_clipping_acts_on_the_hand_written_gradients_as_on_autograds():
     cfg = SACConfig(max_grad_norm=0.05)
     a = _sac(cfg)
     b = copy.deepcopy(a)
-    b.cfg = dataclasses.replace(cfg, explicit_grads=False)
+    b.cfg = cfg.model_copy(update={"explicit_grads": False})
     batch = _batch(B // 2)
     torch.manual_seed(0)
     sa = a.update([batch])

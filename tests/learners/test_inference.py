@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from learners.inference import NumpyActor, fast_policy, supports
-from learners.networks import ResidualActor, TanhGaussianActor, set_obs_norm
+from learners.networks import TanhGaussianActor, set_obs_norm
 
 OBS, ACT = 60, 7
 
@@ -63,23 +63,6 @@ def test_views_follow_in_place_updates_of_the_module():
     np.testing.assert_allclose(fast.act(o), other.act(o), atol=TOL)
 
 
-def test_residual_actor_matches_torch():
-    base = _actor(False)
-    res = ResidualActor(base, scale=0.2).eval()
-    with torch.no_grad():
-        for p in res.residual.parameters():
-            p.add_(0.3 * torch.randn_like(p))
-    fast = fast_policy(res, np.random.default_rng(0))
-    assert not isinstance(fast, torch.nn.Module)
-    for o in _obs():
-        np.testing.assert_allclose(fast.act(o, True), res.act(o, True), atol=TOL)
-        a = fast.act(o, False)
-        # Within the residual's scale. The numpy base and the torch base sum in another
-        # order, so they differ by float32 error (~4e-5, as TOL says): 1e-6 held only on
-        # the AMX machine the test was written on, and failed on an AVX2-only EPYC.
-        assert np.all(np.abs(a - base.act(o)) <= 0.2 + TOL)
-
-
 def test_other_modules_stay_torch():
     actor = _actor(False).double()
     assert not supports(actor)
@@ -87,7 +70,7 @@ def test_other_modules_stay_torch():
 
 
 def _weights(actor, version: int):
-    from learners.process import actor_bytes
+    from learners.learner import actor_bytes
     from robot_io.messages import PolicyWeights, decode, encode
 
     msg = PolicyWeights(
@@ -97,7 +80,7 @@ def _weights(actor, version: int):
 
 
 def test_a_weight_swap_overwrites_the_running_module_and_its_numpy_form():
-    from robot_io.actor import load_policy
+    from learners.actor import load_policy
 
     first, second = _actor(False, seed=0), _actor(False, seed=1)
     module = load_policy(_weights(first, 1))

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from learners.buffer import MixedSampler, ReplayBuffer
-from learners.networks import CriticEnsemble, TanhGaussianActor, set_obs_norm
+from learners.networks import CriticEnsemble, TanhGaussianActor
 from learners.sac import SAC, SACConfig, polyak_update
+from robot_io.transitions import Transitions
 
 OBS, ACT = 12, 7
 
@@ -16,14 +17,15 @@ def _sampler(seed=0, n=500):
     online, offline = ReplayBuffer(n, OBS, ACT, seed=seed), ReplayBuffer(n, OBS, ACT, seed=seed + 1)
     for buf in (online, offline):
         o = rng.normal(size=(n, OBS)).astype(np.float32)
-        buf.extend(
-            o,
-            rng.uniform(-1, 1, (n, ACT)),
-            rng.random(n) < 0.1,
-            o + 0.01,
-            rng.random(n) < 0.05,
-            np.zeros(n),
-        )
+        f32 = np.float32
+        buf.add_batch(
+            Transitions(
+                obs=o, action=rng.uniform(-1, 1, (n, ACT)).astype(f32),
+                reward=(rng.random(n) < 0.1).astype(f32), next_obs=o + 0.01,
+                done=(rng.random(n) < 0.05).astype(f32), is_intervention=np.zeros(n, f32),
+                episode_index=np.zeros(n, np.int64),
+            )
+        )  # fmt: skip
     return MixedSampler(online, offline, batch_size=64)
 
 
@@ -43,7 +45,6 @@ def _params(module):
             utd_ratio=3,
             backup_entropy=True,
         ),
-        SACConfig(actor_objective="awr"),
         SACConfig(precision="bf16"),
     ],
 )
@@ -92,35 +93,6 @@ def test_actor_step_computes_no_critic_weight_gradients():
     assert all(p.grad is None for p in sac.critic.parameters())
 
 
-def test_awr_weights_rank_rows_by_advantage_and_average_one():
-    from learners.sac import awr_weights
-
-    torch.manual_seed(0)
-    sac = SAC(OBS, ACT, SACConfig(actor_objective="awr", awr_max_weight=5.0))
-    batch = _sampler().sample()
-    _, _, det = sac.actor.sample(batch.obs)
-    w = awr_weights(sac, batch, det)
-    with torch.no_grad():
-        adv = sac.critic(batch.obs, batch.action).mean(0) - sac.critic(batch.obs, det).mean(0)
-    assert torch.isfinite(w).all() and abs(float(w.mean()) - 1.0) < 1e-5
-    order = torch.argsort(adv)
-    assert (w[order].diff() >= -1e-6).all()  # a better row never weighs less
-    sac.cfg.awr_max_weight = 1.0  # exp(z) clipped at 1: every row better than the policy ties
-    w1 = awr_weights(sac, batch, det)
-    better = adv > 0
-    assert 0 < int(better.sum()) < len(adv)
-    assert torch.allclose(w1[better], w1[better].max()) and (w1[~better] < w1[better].max()).all()
-    with pytest.raises(ValueError, match="actor_objective"):
-        SAC(OBS, ACT, SACConfig(actor_objective="nope"))
-
-
-def test_awr_actor_step_takes_no_gradient_through_the_critics():
-    sac = SAC(OBS, ACT, SACConfig(actor_objective="awr"))
-    sac.critic_opt.zero_grad(set_to_none=True)
-    sac.update_actor(_sampler().sample())
-    assert all(p.grad is None for p in sac.critic.parameters())
-
-
 def test_bc_only_pretraining_moves_actor_toward_demos():
     torch.manual_seed(0)
     sac = SAC(OBS, ACT)
@@ -163,25 +135,6 @@ def test_polyak_update():
     torch.testing.assert_close(t[0], torch.full((3,), 0.1))
 
 
-def test_residual_actor_starts_at_the_base_and_stays_within_scale():
-    torch.manual_seed(0)
-    sac = SAC(OBS, ACT, SACConfig(residual_scale=0.2))
-    set_obs_norm(sac.networks(), torch.full((OBS,), 0.5), torch.full((OBS,), 2.0))
-    obs = torch.randn(64, OBS)
-    base = sac.actor(obs).detach()
-    sac.start_residual()
-    torch.testing.assert_close(sac.actor(obs), base)
-    assert torch.equal(sac.actor.residual.obs_norm.scale, torch.full((OBS,), 2.0))
-    sampler = _sampler()
-    for _ in range(30):
-        sac.update(sampler.sample)
-    # Only the residual learns; the base is frozen and the correction is bounded.
-    torch.testing.assert_close(sac.actor.base(obs), base)
-    for a in (sac.actor(obs), sac.actor.sample(obs)[0]):
-        assert ((a - base).abs() <= 0.2 + 1e-6).all()
-    assert not torch.allclose(sac.actor(obs), base)
-
-
 def test_temperature_gradient_matches_autograd():
     from learners.sac import temperature_loss
 
@@ -211,32 +164,6 @@ def test_actor_warmup_leaves_the_actor_alone():
     assert all(torch.equal(a, b) for a, b in zip(before, sac.actor.parameters(), strict=True))
 
 
-def test_bc_only_dims_take_no_gradient_from_q():
-    """With ``bc_only_dims`` the actor's Q term cannot move those action dimensions: the
-    gradient of Q alone (no BC, no entropy) on the rows of the output layer that produce the
-    gripper's mean is exactly zero, while the other dimensions' rows get gradient."""
-    from learners.sac import actor_loss
-
-    batch = _sampler().sample()
-    grads = {}
-    for dims in ((), (6,)):
-        torch.manual_seed(0)
-        sac = SAC(OBS, ACT, SACConfig(bc_alpha=0.0, bc_only_dims=dims))
-        with torch.no_grad():
-            sac.log_alpha.fill_(-1e9)  # temperature 0: the loss is -Q alone
-        loss, _, _ = actor_loss(sac, batch)
-        loss.backward()
-        head = sac.actor.net[-1].weight.grad  # rows: ACT means, then ACT log-stds
-        grads[dims] = head[:ACT].abs().sum(dim=1)
-    assert (grads[()] > 0).all()
-    assert grads[(6,)][6] == 0 and (grads[(6,)][:6] > 0).all()
-
-
-def test_bc_only_dims_are_checked():
-    with pytest.raises(ValueError, match="bc_only_dims"):
-        SAC(OBS, ACT, SACConfig(bc_only_dims=(7,)))
-
-
 def test_bf16_autocast_keeps_q_values_and_log_probs_in_fp32():
     """Under bf16 autocast the hidden layers run in bf16, but the critics' and the actor's
     last layers run in fp32: Q-values, means and log-probs keep fp32 precision."""
@@ -252,3 +179,14 @@ def test_bf16_autocast_keeps_q_values_and_log_probs_in_fp32():
     assert {t.dtype for t in (q16, logp, a, det, mean, log_std)} == {torch.float32}
     assert torch.allclose(q16, q32, atol=0.05)  # bf16 hidden layers: close, not equal
     assert not torch.equal(q16, q32)
+
+
+def test_a_bad_config_is_refused_by_field():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="critic_subset"):
+        SACConfig(num_critics=2, critic_subset=3)
+    with pytest.raises(ValidationError, match="precision"):
+        SACConfig(precision="fp8")
+    with pytest.raises(ValidationError, match="hiden"):
+        SACConfig.model_validate({"hiden": [8]})

@@ -4,24 +4,24 @@ import numpy as np
 import torch
 
 from learners.checkpoint import load_actor
-from learners.sac import SACConfig
-from learners.trainer import TrainConfig, evaluate, read_metrics, steps_to_threshold, train
-from robot_io.tasks import make_env
+from learners.config import JobConfig
+from learners.metrics import read_metrics
+from learners.trainer import train
 
 
 def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift_demos):
-    cfg = TrainConfig(
+    cfg = JobConfig(
         task="lift",
-        demos=[str(lift_demos)],
+        datasets=[str(lift_demos)],
         steps=300,
-        eval_every=150,
-        eval_episodes=2,
-        final_eval_episodes=2,
-        pretrain_steps=50,
-        learning_starts=100,
+        eval={"every": 150, "episodes": 2, "final_episodes": 2},
         checkpoint_every=150,
-        sac=SACConfig(hidden=(64, 64), batch_size=64, utd_ratio=2),
-    )
+        checkpoints_kept=5,
+        learner={
+            "hidden": (64, 64), "batch_size": 64, "utd_ratio": 2, "pretrain_steps": 50,
+            "learning_starts": 100,
+        },
+    )  # fmt: skip
     summary = train(cfg, tmp_path, progress=False)
     rows = read_metrics(tmp_path / "metrics.jsonl")
     evals = [r for r in rows if r["kind"] == "eval"]
@@ -33,19 +33,21 @@ def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift
     assert (tmp_path / "learning_curve.png").stat().st_size > 1000
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [
         "latest",
-        "step_0000150",
-        "step_0000300",
+        "step_00000150",
+        "step_00000300",
     ]
+    assert JobConfig.load(tmp_path / "job.json") == cfg
     assert (
         json.loads((tmp_path / "summary.json").read_text())["final_eval"] == summary["final_eval"]
     )
     actor, meta = load_actor(tmp_path / "policy")
     assert meta["task"]["name"] == "lift" and actor.obs_dim == 42
-    # standardised by the demos' stats (TrainConfig.obs_norm), carried in the export
+    # standardised by the demos' stats (learner.obs_norm), carried in the export
+    from learners.core import load_demos
     from learners.networks import obs_stats
-    from learners.trainer import load_demos
+    from robot_io.tasks import get_task
 
-    loc, scale = obs_stats(load_demos([str(lift_demos)], "lift", "sparse").obs)
+    loc, scale = obs_stats(load_demos([str(lift_demos)], get_task("lift"), "sparse").obs)
     assert torch.equal(actor.obs_norm.loc, loc) and torch.equal(actor.obs_norm.scale, scale)
     # policy_best/: the actor of the best evaluation, with the score that chose it
     _, best = load_actor(tmp_path / "policy_best")
@@ -59,67 +61,21 @@ def test_sac_smoke_run_writes_metrics_checkpoints_plot_and_policy(tmp_path, lift
 
 
 def test_bc_learns_the_demos(tmp_path, lift_demos):
-    cfg = TrainConfig(
+    cfg = JobConfig(
         task="lift",
-        algo="bc",
-        demos=[str(lift_demos)],
+        learner={"algo": "bc"},
+        datasets=[str(lift_demos)],
         steps=400,
-        eval_every=0,
-        final_eval_episodes=2,
+        eval={"every": 200, "episodes": 2, "final_episodes": 2},
     )
-    cfg.bc.steps = 400
-    train(cfg, tmp_path, progress=False)
+    summary = train(cfg, tmp_path, progress=False)
+    evals = [r for r in read_metrics(tmp_path / "metrics.jsonl") if r["kind"] == "eval"]
+    assert [e["step"] for e in evals] == [200, 400] and summary["final_eval"]["step"] == 400
     losses = [
         r["bc_loss"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["kind"] == "train"
     ]
     assert losses[-1] < 0.5
     assert (tmp_path / "policy" / "actor.safetensors").exists()
-
-
-def test_evaluate_is_deterministic(lift_env):
-    from learners.networks import TanhGaussianActor
-
-    actor = TanhGaussianActor(42, 7, (32,))
-    a, b = evaluate(actor, lift_env, 2), evaluate(actor, lift_env, 2)
-    assert a == b and a.episodes == 2
-
-
-def test_steps_to_threshold():
-    evals = [
-        {"step": 0, "success_rate": 0.1},
-        {"step": 10, "success_rate": 0.95},
-        {"step": 20, "success_rate": 0.5},
-    ]
-    assert steps_to_threshold(evals, 0.9) == 10
-    assert steps_to_threshold(evals, 0.99) is None
-
-
-def test_scripted_policy_cycle_time_is_reported():
-    env = make_env("lift")
-    from demos.experts import make_expert
-
-    class ExpertActor:
-        def __init__(self):
-            self.expert = make_expert(env)
-
-        def act(self, obs):
-            if env.t == 0:
-                self.expert.reset()
-            return self.expert.act(obs)
-
-    res = evaluate(ExpertActor(), env, 2)
-    assert res.success_rate == 1.0 and 0.5 < res.cycle_time_s < 5.0
-
-
-def test_success_bonus_lands_on_the_successful_demo_steps_only(lift_demos):
-    from learners.trainer import load_demos
-
-    plain = load_demos([str(lift_demos)], "lift", "sparse")
-    bonus = load_demos([str(lift_demos)], "lift", "sparse", success_bonus=5.0)
-    done = plain.done.astype(bool)
-    assert done.any() and (~done).any()
-    np.testing.assert_allclose(bonus.reward[done], plain.reward[done] + 5.0)
-    np.testing.assert_array_equal(bonus.reward[~done], plain.reward[~done])
 
 
 def test_curves_align_link_evaluations_by_order_and_others_by_step(tmp_path):

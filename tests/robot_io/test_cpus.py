@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from robot_io import cpus
-from robot_io.link import Keys, LivenessMonitor, free_port, open_router
+from robot_io.link import Keys, free_port, open_router
+from robot_io.liveness import LivenessMonitor
 
 needs_two = pytest.mark.skipif(
     not cpus.supported() or len(cpus.available()) < 2, reason="needs sched_setaffinity, 2 CPUs"

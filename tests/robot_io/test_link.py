@@ -13,8 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from robot_io.actor import RobotClient
-from robot_io.link import Keys, LivenessMonitor, open_session
+from robot_io.client import RobotClient
+from robot_io.link import Keys, open_session
+from robot_io.liveness import LivenessMonitor
 from robot_io.robot import RobotServer
 from robot_io.tasks import make_env
 
@@ -313,7 +314,7 @@ def test_the_policy_slot_keeps_the_newest_weights_and_when_they_arrived(router):
     arrived (after its publish stamp, before the take)."""
     from collections import Counter
 
-    from robot_io.actor import PolicySlot
+    from robot_io.client import PolicySlot
     from robot_io.messages import PolicyWeights, encode
 
     endpoint, _ = router
@@ -366,7 +367,7 @@ def test_weights_that_arrive_during_a_slow_step_are_swapped_in_before_it_ends(
     still returns its observation (for either kind of inbox on the hot key)."""
     from collections import Counter
 
-    from robot_io.actor import PolicySlot
+    from robot_io.client import PolicySlot
     from robot_io.messages import ActionCommand, Observation, PolicyWeights, decode, encode
 
     monkeypatch.setenv("HILSERVE_HOT_INBOX", kind)
@@ -419,7 +420,7 @@ def test_weights_that_arrive_during_a_slow_reset_are_swapped_in_before_it_ends(r
     and the reset still returns the robot's first observation."""
     from collections import Counter
 
-    from robot_io.actor import PolicySlot
+    from robot_io.client import PolicySlot
     from robot_io.messages import Observation, PolicyWeights, ResetRequest, decode, encode
 
     endpoint, _ = router

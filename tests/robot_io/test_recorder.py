@@ -18,7 +18,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
-from robot_io.link import Keys, LivenessMonitor, open_session
+from robot_io.link import Keys, open_session
+from robot_io.liveness import LivenessMonitor
 from robot_io.messages import Observation, decode, encode, floats
 from robot_io.recorder import Recorder
 
@@ -148,32 +149,3 @@ def test_log_time_is_when_each_message_entered_the_link(router, tmp_path):
         slack = 1_000_000 if robot == 0 else 50_000_000  # the router stamps on arrival
         assert before <= m.log_time <= after + slack, (robot, i, m.log_time - before)
     assert times == sorted(times)  # written in timestamp order
-
-
-def test_a_toggled_recorder_logs_only_while_it_listens(router, tmp_path):
-    """``listening`` off (``hilserve record --toggle-s``, for benchmarks): the writer thread
-    undeclares the subscriber, so nothing is sent to the recorder; on: it listens again."""
-    endpoint, _ = router
-    keys = Keys("toggled")
-    rec_session = open_session(endpoint, peer=True)
-    rec = Recorder(rec_session, keys, tmp_path, drain_every_s=0.02)
-    peer = open_session(endpoint, peer=True)
-    pub = peer.declare_publisher(keys.obs(0))
-    time.sleep(1.0)
-    for step, listening in enumerate([True, False, True]):
-        rec.listening = listening
-        time.sleep(0.5)  # the writer thread (un)declares its subscriber, the peers learn of it
-        pub.put(encode(Observation(episode=0, step=step, obs=[0.0] * 42)))
-        time.sleep(0.2)
-    files = rec.close()
-    pub.undeclare()
-    peer.close()
-    rec_session.close()
-    with open(files[0], "rb") as fh:
-        steps = [
-            decode(Observation, msg.data).step
-            for _, channel, msg in make_reader(fh).iter_messages()
-            if channel.topic == keys.obs(0)
-        ]
-    assert steps == [0, 2]
-    assert rec.counters["toggles"] == 2

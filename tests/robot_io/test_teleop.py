@@ -9,7 +9,8 @@ from collections import Counter
 
 import numpy as np
 
-from robot_io.actor import Actor, ActorConfig
+from learners.actor import Actor
+from learners.config import JobConfig
 from robot_io.link import Inbox, Keys
 from robot_io.messages import TeleopCommand, TeleopStatus, TransitionBatch, encode
 from robot_io.robot import RobotServer
@@ -81,9 +82,9 @@ def test_human_actions_become_intervention_transitions_in_both_buffers(link, lif
     rth = threading.Thread(target=server.run, args=(stop,), daemon=True)
     rth.start()
     sink = Inbox(link(), keys.transitions, TransitionBatch)
-    cfg = ActorConfig(steps=1000, eval_episodes=0, final_eval_episodes=0, eval_at_start=False,
-                      wait_for_policy=False, batch_size=8, final_sync_timeout_s=0.1,
-                      teleop_hold_timeout_s=0.5)  # fmt: skip
+    cfg = JobConfig(steps=1000, eval={"episodes": 0, "final_episodes": 0},
+                    actor={"wait_for_policy": False, "batch_size": 8, "final_sync_timeout_s": 0.1,
+                           "teleop_hold_timeout_s": 0.5})  # fmt: skip
     actor = Actor(link(), keys, cfg)
     human = link()
     pub = human.declare_publisher(keys.teleop(0))
@@ -121,17 +122,15 @@ def test_human_actions_become_intervention_transitions_in_both_buffers(link, lif
     assert (acts[:, 2] <= 0.5).all() and (acts[:, 2] >= 0).all()
     assert actor.counters["safety.workspace_clips"] > 0
     assert row2["interventions"] == 0  # let go: the policy drives again
-    from learners.process import Learner
-    from learners.sac import SACConfig
-    from learners.trainer import TrainConfig
+    from learners.learner import Learner
 
-    learner = Learner(link(), Keys("human-l"), TrainConfig(demos=[str(lift_demos)], steps=1000,
-                      sac=SACConfig(hidden=(32, 32))), tmp_path)  # fmt: skip
-    n0 = len(learner.offline)
+    job = JobConfig(datasets=[str(lift_demos)], steps=1000, learner={"hidden": (32, 32)})
+    learner = Learner(link(), Keys("human-l"), job, tmp_path)
+    n0 = len(learner.core.offline)
     for b in batches:
         learner.ingest(b)
-    assert len(learner.online) == sum(b.n for b in batches)
-    assert len(learner.offline) == n0 + len(inter)  # interventions also join the demos
+    assert len(learner.core.online) == sum(b.n for b in batches)
+    assert len(learner.core.offline) == n0 + len(inter)  # interventions also join the demos
     learner.close()
     actor.close()
     stop.set()

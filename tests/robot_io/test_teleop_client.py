@@ -13,7 +13,8 @@ from collections import Counter
 
 import numpy as np
 
-from robot_io.actor import Actor, ActorConfig
+from learners.actor import Actor
+from learners.config import JobConfig
 from robot_io.link import Inbox, Keys, free_port, open_router, open_session
 from robot_io.messages import TransitionBatch
 from robot_io.robot import RobotServer
@@ -42,8 +43,8 @@ def test_keys_in_a_terminal_move_the_arm():
     stop, stop_robot = threading.Event(), threading.Event()  # the actor stops first
     threading.Thread(target=server.run, args=(stop_robot,), daemon=True).start()
     sink = Inbox(ssess, keys.transitions, TransitionBatch)
-    cfg = ActorConfig(steps=1_000_000, eval_episodes=0, final_eval_episodes=0,
-                      eval_at_start=False, wait_for_policy=False, batch_size=8)  # fmt: skip
+    cfg = JobConfig(steps=1_000_000, eval={"episodes": 0, "final_episodes": 0},
+                    actor={"wait_for_policy": False, "batch_size": 8})  # fmt: skip
     actor = Actor(asess, keys, cfg)
     ath = threading.Thread(target=actor.run, args=(stop,), daemon=True)
     ath.start()

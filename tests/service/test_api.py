@@ -17,8 +17,11 @@ from robot_io.link import free_port
 TINY = {
     "task": "lift",
     "learner": {
-        "sac": {"hidden": [64, 64], "batch_size": 64},
-        "train": {"pretrain_steps": 50, "learning_starts": 32, "actor_warmup_steps": 64},
+        "hidden": [64, 64],
+        "batch_size": 64,
+        "pretrain_steps": 50,
+        "learning_starts": 32,
+        "actor_warmup_steps": 64,
     },
     "eval": {"every": 0, "episodes": 1, "final_episodes": 2},
 }
@@ -97,8 +100,15 @@ def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "steps"]
         r = c.post("/v1/jobs", json={"task": "fly"})
         assert r.status_code == 422 and "unknown task 'fly'" in r.text
-        r = c.post("/v1/jobs", json={"task": "lift", "learner": {"sac": {"gama": 0.9}}})
-        assert r.status_code == 422 and "gama" in r.text
+        r = c.post("/v1/jobs", json={"task": "lift", "learner": {"gama": 0.9}})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == [
+            "body",
+            "learner",
+            "sac",
+            "gama",
+        ]
+        r = c.post("/v1/jobs", json={"task": "lift", "learner": {"algo": "bc"}})
+        assert r.status_code == 422 and "hilserve train" in r.text
         r = c.post("/v1/jobs", json={"task": "lift", "cpu_latency_us": -1})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "cpu_latency_us"]
         r = c.post("/v1/jobs", json={"task": "lift", "cpu_placement": "spread"})
@@ -108,7 +118,7 @@ def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
         r = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "stack"})
         assert r.status_code == 422 and "observation.state" in r.text
         assert c.get("/v1/jobs/nope").status_code == 404
-        big = {"task": "lift", "learner": {"train": {"x" * 2_000_000: 1}}}
+        big = {"task": "lift", "learner": {"x" * 2_000_000: 1}}
         assert c.post("/v1/jobs", json=big).status_code == 413
 
 

@@ -49,9 +49,13 @@ def _write_cfg(tmp_path, **over):
     cfg.write_text(
         json.dumps(
             {
-                "sac": {"hidden": [32, 32], "batch_size": 32},
-                "pretrain_steps": 10,
-                "learning_starts": 50,
+                "learner": {
+                    "hidden": [32, 32],
+                    "batch_size": 32,
+                    "pretrain_steps": 10,
+                    "learning_starts": 50,
+                    **over.pop("learner", {}),
+                },
                 **over,
             }
         )
@@ -105,12 +109,13 @@ def test_run_refuses_an_unknown_config_key_by_name(recorded, tmp_path):
         "--config", str(cfg), check=False,
     )  # fmt: skip
     assert p.returncode == 2
-    assert "unknown key 'actor.batchsize'" in " ".join(p.stdout.split())
+    assert "actor.batchsize: unknown key" in " ".join(p.stdout.split())
     assert not (tmp_path / "r" / "job.json").exists()  # refused before anything started
 
 
 @pytest.mark.parametrize(
-    ("cfg", "named"), [({"sac": {"hiden": [64]}}, "sac.hiden"), ({"evl_every": 5}, "evl_every")]
+    ("cfg", "named"),
+    [({"learner": {"hiden": [64]}}, "learner.hiden"), ({"eval": {"evry": 5}}, "eval.evry")],
 )
 def test_train_refuses_an_unknown_config_key_by_name(tmp_path, cfg, named):
     path = tmp_path / "bad.json"
@@ -119,7 +124,7 @@ def test_train_refuses_an_unknown_config_key_by_name(tmp_path, cfg, named):
         "train", "--steps", "10", "--out", str(tmp_path / "r"), "--config", str(path), check=False
     )
     assert p.returncode == 2
-    assert f"unknown key {named!r}" in " ".join(p.stdout.split())
+    assert f"{named}: unknown key" in " ".join(p.stdout.split())
     assert not (tmp_path / "r").exists()
 
 
@@ -127,7 +132,7 @@ def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path)
     """``hilserve run``: the four processes over zenoh, with --config reaching each config
     (learner, actor and its safety layer, job) and the run dir holding the job's outputs."""
     cfg = _write_cfg(
-        tmp_path, learning_starts=32, actor_warmup_steps=32, publish_every=10,
+        tmp_path, learner={"learning_starts": 32, "actor_warmup_steps": 32}, publish_every=10,
         actor={"batch_size": 8, "safety": {"max_action": 0.5}},
     )  # fmt: skip
     run = tmp_path / "run"
@@ -138,9 +143,9 @@ def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path)
     )  # fmt: skip
     assert "ok" in p.stdout
     spec = json.loads((run / "job.json").read_text())
-    assert spec["train"]["sac"]["hidden"] == [32, 32] and spec["train"]["seed"] == 3
-    assert spec["actor"]["batch_size"] == 8 and spec["actor"]["seed"] == 3
-    assert spec["actor"]["safety"]["max_action"] == 0.5 and not spec["actor"]["eval_at_start"]
+    assert spec["learner"]["hidden"] == [32, 32] and spec["seed"] == 3
+    assert spec["actor"]["batch_size"] == 8 and spec["eval"]["episodes"] == 0
+    assert spec["actor"]["safety"]["max_action"] == 0.5
     assert spec["publish_every"] == 10
     summary = json.loads((run / "summary.json").read_text())
     assert summary["lost_transitions"] == 0 and summary["final_eval"]["episodes"] == 1

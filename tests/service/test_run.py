@@ -14,25 +14,22 @@ from collections import Counter
 import pytest
 from mcap.reader import make_reader
 
-from learners.sac import SACConfig
-from learners.trainer import TrainConfig
+from learners.config import JobConfig
 from robot_io import cpus
-from robot_io.actor import ActorConfig
 from robot_io.link import Keys, open_session
 from robot_io.messages import ActionCommand, DecodeError, TransitionBatch, decode
-from service.runner import JobRunner, JobSpec
+from service.runner import JobRunner, role_commands
 
 
-def small_spec(job: str, demos, steps: int) -> JobSpec:
-    train = TrainConfig(
-        task="lift", demos=[str(demos)], steps=steps, pretrain_steps=50, learning_starts=32,
-        actor_warmup_steps=64, checkpoint_every=0, sac=SACConfig(hidden=(64, 64), batch_size=64),
+def small_spec(demos, steps: int, **kw) -> JobConfig:
+    return JobConfig(
+        task="lift", datasets=[str(demos)], steps=steps, publish_every=20, flush_every_s=0.5,
+        checkpoint_every=1_000_000, eval={"every": 0, "episodes": 1, "final_episodes": 2},
+        actor={"batch_size": 16},
+        learner={"hidden": (64, 64), "batch_size": 64, "pretrain_steps": 50,
+                 "learning_starts": 32, "actor_warmup_steps": 64},
+        **kw,
     )  # fmt: skip
-    actor = ActorConfig(
-        task="lift", steps=steps, eval_every=0, eval_episodes=1, final_eval_episodes=2,
-        batch_size=16,
-    )  # fmt: skip
-    return JobSpec(job=job, train=train, actor=actor, publish_every=20, flush_every_s=0.5)
 
 
 def start(runner: JobRunner):
@@ -58,10 +55,10 @@ def actor_sent(runner) -> int:
 
 def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos, tmp_path):
     steps = 240
-    spec = small_spec("e2e", lift_demos, steps)
-    spec.cpu_placement = "isolate"  # on 2 cores: the robot's loop on CPU 1, the rest on 0
+    # on 2 cores, "isolate" puts the robot's loop on CPU 1 and the rest on CPU 0
+    spec = small_spec(lift_demos, steps, cpu_placement="isolate")
     cpus_before = cpus.available()
-    runner = JobRunner(spec, tmp_path / "run", progress=False)
+    runner = JobRunner("e2e", spec, tmp_path / "run", progress=False)
     th, out = start(runner)
     wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
     # garbage on every key of the job while it runs
@@ -136,7 +133,7 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
     assert all(commanded[k] == v for k, v in versions.items())
     assert len(set(versions.values())) > 1
     assert meta["hilserve"]["job"] == "e2e"
-    assert json.loads(meta["hilserve"]["job_spec"])["train"]["task"] == "lift"
+    assert JobConfig.model_validate_json(meta["hilserve"]["job_spec"]) == spec
     assert schemas["robot/0/obs"] == ("hilserve.Observation", "jsonschema")
     assert schemas["transitions"] == ("hilserve.TransitionBatch", "jsonschema")
     assert schemas["policy/version"] == ("hilserve.PolicyVersion", "jsonschema")
@@ -165,7 +162,7 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
 
 @pytest.mark.parametrize("victim", ["actor/0"])
 def test_a_killed_process_is_reported_within_seconds(lift_demos, tmp_path, victim):
-    runner = JobRunner(small_spec("kill", lift_demos, 50_000), tmp_path / "run", progress=False)
+    runner = JobRunner("kill", small_spec(lift_demos, 50_000), tmp_path / "run", progress=False)
     th, out = start(runner)
     wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
     os.kill(runner.procs[victim].pid, signal.SIGKILL)
@@ -189,14 +186,14 @@ def policy_versions(path) -> list[int]:
 
 def test_a_resumed_job_continues_its_numbering_and_weights_version(lift_demos, tmp_path):
     run = tmp_path / "run"
-    first = JobRunner(small_spec("again", lift_demos, 96), run, progress=False).run()
+    first = JobRunner("again", small_spec(lift_demos, 96), run, progress=False).run()
     assert first.ok, first.reason
     (log0,) = first.summary["mcap"]
     v_end = policy_versions(log0)[-1]
 
-    spec = JobSpec.load(run / "job.json")  # the same job, with a larger budget
-    spec.train.steps = spec.actor.steps = 192
-    second = JobRunner(spec, run, progress=False).run()
+    spec = JobConfig.load(run / "job.json")  # the same job, with a larger budget
+    assert spec == small_spec(lift_demos, 96) and (run / "job_id").read_text() == "again"
+    second = JobRunner("again", spec.model_copy(update={"steps": 192}), run, progress=False).run()
     assert second.ok, second.reason
     hb = {k: Counter(v["counters"]) for k, v in second.summary["heartbeats"].items()}
     assert hb["learner/0"]["resumes"] == 1
@@ -210,62 +207,56 @@ def test_a_resumed_job_continues_its_numbering_and_weights_version(lift_demos, t
     assert policy_versions(log1)[0] == v_end  # the resumed learner re-sent the same version
 
 
-def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router(tmp_path):
-    from service.runner import role_commands
+def _cmds(spec, connect="tcp/127.0.0.1:7447", place=None, tmp="/tmp/x"):
+    from pathlib import Path
 
-    spec = JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="peer")
-    local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
+    return role_commands("p", Path(tmp) / "job.json", spec, connect, Path(tmp), place)
+
+
+def test_peer_link_puts_robot_and_actor_on_peer_sessions_for_a_local_router():
+    spec = JobConfig(link="peer")
+    local = _cmds(spec)
     assert {n for n, argv in local.items() if "--peer" in argv} == {
         "robot/0",
         "actor/0",
         "recorder/0",
     }
-    remote = role_commands(tmp_path / "job.json", spec, "tcp/10.0.0.5:7447", tmp_path)
+    remote = _cmds(spec, "tcp/10.0.0.5:7447")
     assert not any("--peer" in argv for argv in remote.values())  # peers advertise loopback
-    assert JobSpec.from_dict(spec.to_dict()).link == "peer"
-    spec.link = "client"
-    local = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
-    assert not any("--peer" in argv for argv in local.values())
-    with pytest.raises(ValueError, match="link must be client or peer"):
-        JobSpec(job="p", train=TrainConfig(task="lift"), actor=ActorConfig(), link="direct")
+    assert not any("--peer" in argv for argv in _cmds(JobConfig(link="client")).values())
 
 
-def test_robot_processes_get_the_jobs_cpu_latency_request(tmp_path):
-    from service.runner import role_commands
-
-    spec = JobSpec(job="q", train=TrainConfig(task="lift"), actor=ActorConfig())
+def test_robot_processes_get_the_jobs_cpu_latency_request():
+    spec = JobConfig()
     assert spec.cpu_latency_us == 0  # the default: idle CPUs poll while the job runs
-    argv = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)["robot/0"]
+    argv = _cmds(spec)["robot/0"]
     assert argv[argv.index("--cpu-latency-us") + 1] == "0"
-    spec.cpu_latency_us = None
-    assert JobSpec.from_dict(spec.to_dict()).cpu_latency_us is None
-    argv = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)["robot/0"]
+    argv = _cmds(JobConfig(cpu_latency_us=None))["robot/0"]
     assert argv[argv.index("--cpu-latency-us") + 1] == "-1"  # the robot CLI's "no request"
-    with pytest.raises(ValueError, match="cpu_latency_us must be >= 0"):
-        JobSpec(job="q", train=TrainConfig(task="lift"), actor=ActorConfig(), cpu_latency_us=-3)
 
 
-def test_placed_jobs_give_each_robot_a_core_and_every_other_process_the_rest(tmp_path):
+def test_placed_jobs_give_each_robot_a_core_and_every_other_process_the_rest():
     from robot_io.cpus import Placement
-    from service.runner import placement, role_commands
+    from service.runner import placement
 
-    spec = JobSpec(job="c", train=TrainConfig(task="lift"), actor=ActorConfig(), num_actors=2)
+    spec = JobConfig().model_copy(update={"num_actors": 2})
     assert spec.cpu_placement == "auto"  # the default: isolate where robots + 2 cores
-    place = Placement(control=(3, 2), shared=(0, 1))
-    cmds = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path, place)
+    cmds = _cmds(spec, place=Placement(control=(3, 2), shared=(0, 1)))
     for name, argv in cmds.items():
         assert argv[argv.index("--cpus") + 1] == "0,1", name
     assert cmds["robot/0"][cmds["robot/0"].index("--control-cpu") + 1] == "3"
     assert cmds["robot/1"][cmds["robot/1"].index("--control-cpu") + 1] == "2"
     assert not any("--control-cpu" in a for n, a in cmds.items() if not n.startswith("robot/"))
-    unplaced = role_commands(tmp_path / "job.json", spec, "tcp/127.0.0.1:7447", tmp_path)
-    assert not any("--cpus" in argv for argv in unplaced.values())
+    assert not any("--cpus" in argv for argv in _cmds(spec).values())
     assert placement(spec, "tcp/10.0.0.5:7447") is None  # processes elsewhere: not ours to place
     got = placement(spec, "tcp/127.0.0.1:7447")
     assert got == cpus.plan(2, shared_min=2)  # auto: only with 2 cores left to share
     assert got is None or len(got.shared) >= 2
-    spec.cpu_placement = "none"
-    assert JobSpec.from_dict(spec.to_dict()).cpu_placement == "none"
-    assert placement(spec, "tcp/127.0.0.1:7447") is None
-    with pytest.raises(ValueError, match="cpu_placement must be one of auto, isolate, none"):
-        JobSpec(job="c", train=TrainConfig(task="lift"), actor=ActorConfig(), cpu_placement="x")
+    assert (
+        placement(spec.model_copy(update={"cpu_placement": "none"}), "tcp/127.0.0.1:7447") is None
+    )
+
+
+def test_a_bc_job_is_refused_by_the_runner(tmp_path):
+    with pytest.raises(ValueError, match="hilserve train"):
+        JobRunner("bc", JobConfig(learner={"algo": "bc"}), tmp_path, progress=False)

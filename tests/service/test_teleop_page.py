@@ -73,14 +73,19 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
                 timeout=30_000,
             )
             assert "connected as browser-" in page.inner_text("#link")
+            # the policy may have driven the arm anywhere: move it up from the lower half of
+            # the workspace, down from the upper half (the safety layer stops it at a face)
+            page.wait_for_function("document.getElementById('eef').textContent.includes(',')")
+            z_now = float(page.inner_text("#eef").split(",")[2])
+            key, sign = ("r", 1.0) if z_now < 1.0 else ("f", -1.0)
             sink.drain()
             page.keyboard.press("i")  # intervene on
-            page.keyboard.down("r")  # hold "up"
+            page.keyboard.down(key)  # hold "up" (or "down")
             page.wait_for_function(
                 "document.getElementById('control').textContent.startsWith('HUMAN')"
             )
             page.wait_for_timeout(2000)
-            page.keyboard.up("r")
+            page.keyboard.up(key)
             assert page.inner_text("#rtt").endswith("ms")
 
             # a second page is refused, and says why
@@ -96,7 +101,7 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
                     for i in range(b.n) if b.is_intervention[i]]  # fmt: skip
 
             # closing the page mid-intervention hands control back to the policy
-            page.keyboard.down("r")
+            page.keyboard.down(key)
             page.wait_for_timeout(300)
             page.close()
             browser.close()
@@ -109,12 +114,12 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
         link.close()
 
     assert len(rows) > 20
-    up = [a for _, a, _ in rows if a[2] > 0]
-    assert len(up) > 10 and all(np.isclose(a[2], 0.5) or a[2] < 0.5 for a in up)  # safety clips
+    moved = [sign * a[2] for _, a, _ in rows if sign * a[2] > 0]
+    assert len(moved) > 10 and all(np.isclose(m, 0.5) or m < 0.5 for m in moved)  # safety clips
     z = get_task("lift").obs_slices()["robot0_eef_pos"].start + 2
     ep = max(set(e for *_, e in rows), key=[e for *_, e in rows].count)
     zs = [o[z] for o, _, e in rows if e == ep]
-    assert zs[-1] > zs[0] + 0.02, (zs[0], zs[-1])  # the arm went up by > 2 cm
+    assert sign * (zs[-1] - zs[0]) > 0.02, (z_now, zs[0], zs[-1])  # the arm moved by > 2 cm
     assert after and not any(after)  # the policy drives again
 
     # the log: camera frames Foxglove can show, the page's commands and the flags

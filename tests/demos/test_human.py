@@ -14,7 +14,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from demos.export import export_logs
-from robot_io.human import HumanConfig, SupervisorLogic
+from demos.human import HumanConfig, SupervisorLogic
 from robot_io.messages import DecodeError, Observation, TeleopCommand, TransitionBatch, decode
 from robot_io.tasks import EVAL_EPISODE_BASE, EVAL_SEED_BASE, make_env, train_seed_base
 from robot_io.verify import verify_logs
@@ -80,10 +80,10 @@ def test_the_expert_finishes_what_a_random_policy_cannot():
 
 def test_scripted_interventions_reach_both_buffers_and_the_log(lift_demos, tmp_path):
     steps = 300
-    spec = small_spec("human", lift_demos, steps)
-    spec.interventions = "scripted"
-    spec.human = HumanConfig(patience=10, budget_decay=1.0)
-    runner = JobRunner(spec, tmp_path / "run", progress=False)
+    spec = small_spec(
+        lift_demos, steps, interventions="scripted", human={"patience": 10, "budget_decay": 1.0}
+    )
+    runner = JobRunner("human", spec, tmp_path / "run", progress=False)
     result = runner.run()
     assert result.ok, result.reason
     summary = result.summary

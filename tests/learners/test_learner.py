@@ -9,20 +9,20 @@ import numpy as np
 import torch
 from zenoh import CongestionControl
 
+from learners.actor import load_policy
 from learners.checkpoint import load_actor
-from learners.process import Learner
-from learners.sac import SACConfig
-from learners.trainer import TrainConfig
-from robot_io.actor import load_policy
+from learners.config import JobConfig
+from learners.learner import Learner
 from robot_io.link import Inbox, Keys
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode, floats
 
 
 def cfg(demos):
-    return TrainConfig(
-        task="lift", demos=[str(demos)], steps=2_000, pretrain_steps=30, learning_starts=16,
-        actor_warmup_steps=40, checkpoint_every=0,
-        sac=SACConfig(hidden=(32, 32), batch_size=32),
+    return JobConfig(
+        task="lift", datasets=[str(demos)], steps=2_000, publish_every=10,
+        checkpoint_every=1_000_000,
+        learner={"hidden": (32, 32), "batch_size": 32, "pretrain_steps": 30,
+                 "learning_starts": 16, "actor_warmup_steps": 40},
     )  # fmt: skip
 
 
@@ -53,49 +53,23 @@ def run_learner(learner):
 
 
 def test_intake_counts_gaps_and_duplicates_and_trains_at_the_utd_ratio(link, lift_demos, tmp_path):
-    learner = Learner(link(), Keys("lp"), cfg(lift_demos), tmp_path, publish_every=10)
+    learner = Learner(link(), Keys("lp"), cfg(lift_demos), tmp_path)
     rng = np.random.default_rng(0)
-    n_demo = len(learner.offline)
+    n_demo = len(learner.core.offline)
     learner.ingest(batch(0, 20, rng))
     learner.ingest(batch(20, 10, rng))
     learner.ingest(batch(35, 5, rng))  # 30..34 never arrived
     learner.ingest(batch(38, 4, rng))  # 38, 39 are repeats: only 40, 41 are new
     assert learner.counters["lost"] == 5
     assert learner.counters["duplicates"] == 2
-    assert learner.transitions == len(learner.online) == 37
+    assert learner.transitions == len(learner.core.online) == 37
     # interventions (every 4th row of each batch) also go offline: 5 + 3 + 2 + 0 (the repeat
     # batch's only intervention row, its first, was a duplicate)
-    assert len(learner.offline) == n_demo + 10
+    assert len(learner.core.offline) == n_demo + 10
+    assert learner.counters["interventions"] == 10
     # one update per transition after learning_starts, and no more
     learner.pretrain()
-    assert learner.due() == 37 - 16 + 1
-    learner.close()
-
-
-def test_successful_episodes_are_replayed_offline_with_the_success_bonus(
-    link, lift_demos, tmp_path
-):
-    """``success_to_offline``: an episode that ends terminally goes whole to the offline
-    buffer, one cut by the horizon does not; ``success_bonus`` lands on the terminal reward
-    of demos and of online transitions alike."""
-    c = cfg(lift_demos)
-    c.success_to_offline, c.success_bonus = True, 5.0
-    learner = Learner(link(), Keys("sr"), c, tmp_path, publish_every=10)
-    n_demo = len(learner.offline)
-    demo_rewards = learner.offline.storage[:n_demo, learner.offline.layout.reward]
-    assert set(demo_rewards.tolist()) == {0.0, 6.0}  # sparse 1 + bonus 5 on each demo's end
-    rng = np.random.default_rng(0)
-    b = batch(0, 12, rng)
-    b.is_intervention = [False] * 12
-    b.episode = [0] * 5 + [1] * 4 + [2] * 3  # 0 succeeds, 1 is cut by the horizon, 2 runs on
-    b.terminated[4], b.reward[4] = True, 1.0
-    b.truncated[8] = True
-    learner.ingest(b)
-    assert len(learner.offline) == n_demo + 5
-    assert learner.counters["success_replay_episodes"] == 1
-    online_rewards = learner.online.storage[:12, learner.online.layout.reward].tolist()
-    assert online_rewards[4] == 6.0 and sum(online_rewards) == 6.0
-    assert list(learner.replay.pending) == [(0, 2)]  # episode 2 waits for its end
+    assert learner.core.due() == 37 - 16 + 1
     learner.close()
 
 
@@ -105,7 +79,7 @@ def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos
     weights = Inbox(watcher, keys.policy, PolicyWeights)
     feeder = link()
     pub = feeder.declare_publisher(keys.transitions, congestion_control=CongestionControl.BLOCK)
-    learner = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
+    learner = Learner(link(), keys, cfg(lift_demos), tmp_path)
     stop, th = run_learner(learner)
     first = weights.get(timeout=60)
     assert first is not None and first.version == 1 and first.transitions_seen == 0
@@ -115,7 +89,7 @@ def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos
         pub.put(encode(batch(10 * k, 10, rng)))
     wait(lambda: learner.transitions == 60, 60)
     assert learner.counters["lost"] == 0
-    wait(lambda: learner.updates == 60 - 16 + 1 and learner.due() == 0, 60)
+    wait(lambda: learner.updates == 60 - 16 + 1 and learner.core.due() == 0, 60)
     time.sleep(0.3)  # idle with unpublished updates -> it publishes
     stop.set()
     th.join(30)
@@ -127,8 +101,8 @@ def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos
     assert msgs[-1].version == version and msgs[-1].transitions_seen == 60
     assert [m.version for m in msgs] == sorted(m.version for m in msgs)
 
-    again = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
-    assert again.resumed_from is not None
+    again = Learner(link(), keys, cfg(lift_demos), tmp_path)
+    assert again.core.resumed_from is not None
     assert (again.version, again.updates, again.transitions) == (version, 45, 60)
     stop, th = run_learner(again)
     msg = weights.get(timeout=60)
@@ -150,7 +124,7 @@ def test_the_best_evaluated_version_is_exported_as_policy_best(link, lift_demos,
     weights (not its current ones) when it beats the best so far. Unknown versions are
     skipped."""
     keys = Keys("best")
-    learner = Learner(link(), keys, cfg(lift_demos), tmp_path, publish_every=10)
+    learner = Learner(link(), keys, cfg(lift_demos), tmp_path)
     sent = {}
     for _ in range(3):  # versions 1, 2, 3, each with different weights
         with torch.no_grad():

@@ -26,36 +26,42 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
-from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
 
-from robot_io.link import Inbox, Keys, Presence
+from robot_io.link import Inbox, Keys
+from robot_io.liveness import Presence
 from robot_io.messages import Metrics, Observation, TeleopCommand, encode
 from robot_io.safety import WORKSPACES
 from robot_io.tasks import EVAL_EPISODE_BASE, TaskSpec, get_task
 
 
-@dataclass
-class HumanConfig:
-    patience: int = 15
+class HumanConfig(BaseModel):
+    """The simulated human of a job with ``"interventions": "scripted"`` (``"human"``)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    patience: int = Field(15, ge=1, le=10_000)
     """Steps without progress before taking over."""
-    progress_eps: float = 0.01
+    progress_eps: float = Field(0.01, ge=0)
     """Improvement of the episode's best dense reward that counts as progress."""
-    workspace_margin: float = 0.005
+    workspace_margin: float = Field(0.005, ge=0, le=1)
     """Take over when the end effector, one step ahead at its current velocity, would be this
     close (m) to a face of the workspace box."""
-    takeover_steps: int = 80
+    takeover_steps: int = Field(80, ge=1, le=10_000)
     """Longest takeover; the lift expert finishes from anywhere in about 60 steps."""
-    budget: int = 100
+    budget: int = Field(100, ge=0, le=100_000)
     """Intervention steps per episode at the start of training."""
-    budget_decay: float = 0.99
+    budget_decay: float = Field(0.99, ge=0, le=1)
     """Budget factor per training episode (0.99: about a third after 100 episodes)."""
-    min_budget: int = 0
-    noise: float = 0.0
+    min_budget: int = Field(0, ge=0)
+    """The budget never decays below this many steps per episode."""
+    noise: float = Field(0.0, ge=0, le=1)
     """Gaussian noise on the expert's arm actions (a less precise human)."""
-    seed: int = 0
+    seed: int = Field(0, ge=0)
+    """Seeds the expert's noise."""
 
 
 class SupervisorLogic:

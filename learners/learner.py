@@ -1,0 +1,246 @@
+"""The learner process (``hilserve learner``): the learner core fed from the link.
+
+- pre-trains on the demos, then publishes policy version 1; actors wait for it;
+- consumes :class:`TransitionBatch` messages, counting transitions lost (gaps in each actor's
+  numbering) and duplicates, and adds them to the core (:meth:`LearnerCore.add`);
+- runs the updates the core says are due, and waits for data instead of over-training when
+  the actors are slower than the updates;
+- publishes versioned weights every ``publish_every`` updates and whenever it runs out of
+  data with unpublished updates (so actors always end up with the newest weights), and
+  answers queries for the current ones;
+- exports ``policy_best/`` from the actors' evaluation rows, which name the version they ran;
+- checkpoints every ``checkpoint_every`` env steps and on shutdown, and resumes from the
+  latest checkpoint with the same weights version.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import time
+from pathlib import Path
+
+import torch
+import zenoh
+
+from learners.config import JobConfig
+from learners.core import LearnerCore
+from robot_io.link import Inbox, Keys
+from robot_io.liveness import Presence
+from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
+
+RECENT_VERSIONS = 32
+"""Published versions whose weights the learner keeps for ``policy_best/`` (~290 KB each)."""
+TRAIN_LOG_EVERY = 250
+"""Updates between two published ``train`` metrics rows."""
+
+
+def actor_bytes(actor: torch.nn.Module) -> bytes:
+    from safetensors.torch import save
+
+    return save({k: v.detach().contiguous() for k, v in actor.state_dict().items()})
+
+
+class Learner:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        cfg: JobConfig,
+        out_dir: str | Path,
+        resume: bool = True,
+    ):
+        self.cfg, self.out = cfg, Path(out_dir)
+        self.counters: collections.Counter = collections.Counter(
+            {"lost": 0, "duplicates": 0, "transitions": 0}
+        )
+        self.core = LearnerCore(cfg, out_dir, resume=resume, counters=self.counters)
+        self.spec = self.core.spec
+        self.inbox = Inbox(session, keys.transitions, TransitionBatch, self.counters)
+        self.policy_pub = session.declare_publisher(
+            keys.policy, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.metrics_pub = session.declare_publisher(
+            keys.metrics("learner"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        # late-joining (or restarted) actors ask for the current weights on the same key
+        self.queries: queue.Queue = queue.Queue()
+        self._qbl = session.declare_queryable(keys.policy, self.queries.put)
+        self._payload: bytes | None = None
+        # the actors' evaluations name the version they ran: the recent versions' weights are
+        # kept so the best evaluated one can be exported (policy_best/)
+        self._recent: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self.evals = Inbox(session, keys.metrics("actor"), Metrics, self.counters)
+        self.presence = Presence(session, keys, "learner", 0, counters=self.counters)
+        link = self.core.extra_state  # what the last checkpoint kept of the link's state
+        self.version: int = link.get("version", 0)
+        self.next_index: dict[int, int] = {int(k): v for k, v in link.get("next_index", {}).items()}
+        self.published_at = (-1, -1)
+        self._seq = 0
+
+    @property
+    def sac(self):
+        return self.core.algo
+
+    @property
+    def updates(self) -> int:
+        return self.core.updates
+
+    @property
+    def transitions(self) -> int:
+        return self.core.transitions
+
+    def checkpoint(self) -> Path:
+        return self.core.checkpoint({"version": self.version, "next_index": self.next_index})
+
+    # -- link ---------------------------------------------------------------------------
+    def publish(self, new_version: bool = True) -> None:
+        """Send the weights; ``new_version=False`` resends them under the current version
+        (after a resume, so actors see the version the checkpoint had)."""
+        if new_version:
+            self.version += 1
+        self._seq += 1
+        data = actor_bytes(self.core.actor)
+        self._recent[self.version] = data
+        while len(self._recent) > RECENT_VERSIONS:
+            self._recent.popitem(last=False)
+        msg = PolicyWeights(
+            seq=self._seq,
+            version=self.version,
+            config=self.core.actor.config(),
+            data=data,
+            updates=self.updates,
+            transitions_seen=self.transitions,
+            caught_up=self.core.due() <= 0,
+            actor_next={str(k): v for k, v in self.next_index.items()},
+        )
+        self._payload = encode(msg)
+        self.policy_pub.put(self._payload)
+        self.published_at = (self.updates, self.transitions)
+        self.counters["published"] += 1
+
+    def serve_queries(self) -> None:
+        while True:
+            try:
+                q = self.queries.get_nowait()
+            except queue.Empty:
+                return
+            if self._payload is not None:
+                q.reply(q.key_expr, self._payload)
+                self.counters["policy_queries"] += 1
+            else:
+                q.reply_err(b"no weights yet: the learner is pre-training")
+            q.drop()
+
+    def take_evals(self) -> None:
+        """Record the actors' evaluations; export the best version evaluated so far."""
+        for m in self.evals.drain():
+            v = m.values.get("policy_version")
+            if m.row != "eval" or not isinstance(v, int) or v not in self._recent:
+                continue
+            self.core.record_eval({**m.values, "step": m.step}, weights=self._recent[v])
+
+    def metrics(self, row: str, **values) -> None:
+        self._seq += 1
+        msg = Metrics(seq=self._seq, role="learner", row=row, step=self.transitions, values=values)
+        self.metrics_pub.put(encode(msg))
+
+    def ingest(self, batch: TransitionBatch) -> None:
+        expected = self.next_index.get(batch.actor, 0)
+        start = 0
+        if batch.first > expected:
+            self.counters["lost"] += batch.first - expected
+        elif batch.first < expected:
+            start = min(expected - batch.first, batch.n)
+            self.counters["duplicates"] += start
+        self.next_index[batch.actor] = max(expected, batch.first + batch.n)
+        if batch.n - start <= 0:
+            return
+        tr = batch.transitions(start)
+        d = self.spec
+        n = len(tr)
+        if (
+            tr.obs.shape != (n, d.obs_dim)
+            or tr.next_obs.shape != tr.obs.shape
+            or (tr.action.shape != (n, d.action_dim))
+        ):
+            self.counters["dropped"] += 1
+            self.counters["dropped.bad_shape"] += 1
+            return
+        self.core.add(tr)
+
+    # -- loop ---------------------------------------------------------------------------
+    def pretrain(self) -> None:
+        self.presence.beat("pretraining")
+        self.core.pretrain(
+            beat=self.presence.beat,
+            log=lambda i, stats: self.metrics("pretrain", update=i, **stats),
+        )
+
+    def run(self, stop: threading.Event) -> None:
+        if not self.core.pretrained:
+            self.pretrain()
+        self.publish(new_version=self.version == 0)  # a resumed learner keeps its version
+        self.presence.beat("running")
+        t_up = 0.0
+        while not stop.is_set():
+            self.presence.beat()
+            self.serve_queries()
+            self.take_evals()
+            for b in self.inbox.drain():
+                self.ingest(b)
+            if self.core.due() <= 0:
+                if self.published_at != (self.updates, self.transitions):
+                    self.publish()
+                b = self.inbox.get(timeout=0.05)
+                if b is not None:
+                    self.ingest(b)
+                continue
+            t = time.perf_counter()
+            stats = self.core.update(metrics=(self.updates + 1) % TRAIN_LOG_EVERY == 0)
+            t_up += time.perf_counter() - t
+            if stats is not None:
+                self.metrics(
+                    "train",
+                    updates=self.updates,
+                    version=self.version,
+                    lost=self.counters["lost"],
+                    updates_per_s=TRAIN_LOG_EVERY / max(t_up, 1e-9),
+                    **stats,
+                )
+                t_up = 0.0
+            if self.updates % self.cfg.publish_every == 0:
+                self.publish()
+            if self.core.checkpoint_due():
+                self.checkpoint()
+
+    def finish(self) -> None:
+        self.take_evals()
+        self.checkpoint()
+        self.core.export(version=self.version)
+
+    def close(self, state: str = "stopped") -> None:
+        self.presence.close(state)
+        self.serve_queries()
+        self._qbl.undeclare()
+        self.inbox.close()
+        self.evals.close()
+        self.policy_pub.undeclare()
+        self.metrics_pub.undeclare()
+
+
+def main(job: str, connect: str, cfg: JobConfig, out_dir: str) -> None:
+    from robot_io.link import open_session
+    from robot_io.robot import install_stop_handlers
+
+    torch.set_num_threads(1)
+    stop = install_stop_handlers()
+    session = open_session(connect)
+    learner = Learner(session, Keys(job), cfg, out_dir)
+    try:
+        learner.run(stop)
+        learner.finish()
+    finally:
+        learner.close()
+        session.close()

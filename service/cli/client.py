@@ -1,0 +1,250 @@
+"""The service's HTTP client: ``hilserve jobs ...`` and ``hilserve datasets ...``
+(``HILSERVE_URL``, ``HILSERVE_API_TOKEN``)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from service.cli.common import app, console, fail
+
+jobs_app = typer.Typer(help="Talk to a running service: submit, list, show, watch, cancel.")
+datasets_app = typer.Typer(help="Register and list demo datasets on a running service.")
+app.add_typer(jobs_app, name="jobs")
+app.add_typer(datasets_app, name="datasets")
+URL_HELP = "Service URL (HILSERVE_URL)."
+
+
+def client(url: str | None):
+    import httpx
+
+    token = os.environ.get("HILSERVE_API_TOKEN")
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    base = url or os.environ.get("HILSERVE_URL", "http://127.0.0.1:8000")
+    return httpx.Client(base_url=base, headers=headers, timeout=30)
+
+
+def check(resp):
+    """The response's JSON, or exit with the service's error (each bad field named)."""
+    if resp.status_code >= 400:
+        try:
+            detail = resp.json().get("detail")
+        except ValueError:
+            detail = resp.text
+        if isinstance(detail, list):  # pydantic errors: name each field
+            detail = "; ".join(
+                f"{'.'.join(str(p) for p in d['loc'][1:])}: {d['msg']}" for d in detail
+            )
+        elif isinstance(detail, dict) and "problems" in detail:  # a refused dataset
+            detail = detail["error"] + "".join(f"\n  - {p}" for p in detail["problems"])
+        fail(f"HTTP {resp.status_code}: {detail}")
+    return resp.json() if resp.content else None
+
+
+def _job_table(jobs: list[dict]) -> Table:
+    t = Table("id", "state", "task", "env steps", "final success", "reason")
+    for j in jobs:
+        ev = (j.get("result") or {}).get("final_eval") or {}
+        succ = f"{ev['success_rate']:.0%} of {ev['episodes']}" if ev else "-"
+        t.add_row(
+            j["id"], j["state"], j["spec"]["task"], f"{j['env_steps']}/{j['spec']['steps']}",
+            succ, j.get("reason") or "",
+        )  # fmt: skip
+    return t
+
+
+@jobs_app.command("submit")
+def jobs_submit(
+    spec: Annotated[Path, typer.Argument(help="JobConfig JSON (see POST /v1/jobs in /docs).")],
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+    watch: Annotated[bool, typer.Option(help="Follow the job to its end.")] = False,
+) -> None:
+    """Submit a job."""
+    try:
+        body = json.loads(spec.read_text())
+    except (OSError, ValueError) as e:
+        fail(f"{spec}: {e}")
+    with client(url) as c:
+        job = check(c.post("/v1/jobs", json=body))
+    console.print(_job_table([job]))
+    if watch:
+        jobs_watch(job["id"], url)
+
+
+@jobs_app.command("list")
+def jobs_list(
+    state: Annotated[str | None, typer.Option(help="Only jobs in this state.")] = None,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """List jobs, newest first."""
+    with client(url) as c:
+        page = check(c.get("/v1/jobs", params={"state": state} if state else {}))
+    console.print(_job_table(page["items"]))
+
+
+@jobs_app.command("show")
+def jobs_show(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """Show one job in full."""
+    with client(url) as c:
+        console.print_json(json.dumps(check(c.get(f"/v1/jobs/{job_id}"))))
+
+
+@jobs_app.command("cancel")
+def jobs_cancel(
+    job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None
+) -> None:
+    """Cancel a queued or running job."""
+    with client(url) as c:
+        console.print(_job_table([check(c.post(f"/v1/jobs/{job_id}/cancel"))]))
+
+
+@jobs_app.command("watch")
+def jobs_watch(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """Follow a job's live event stream with a progress bar, then print its result."""
+    from tqdm import tqdm
+
+    bar, job = None, None
+    with client(url) as c, c.stream("GET", f"/v1/jobs/{job_id}/events", timeout=None) as r:
+        if r.status_code >= 400:
+            r.read()
+            check(r)
+        event = None
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: "):
+                data = json.loads(line[6:])
+                if event == "state":
+                    job = data
+                    if bar is None:
+                        bar = tqdm(total=data["spec"]["steps"], unit="step", desc=job_id)
+                    bar.set_postfix(state=data["state"], refresh=True)
+                elif event == "metrics" and bar is not None:
+                    if data.get("kind") == "episode":
+                        bar.n = max(bar.n, data["step"])
+                        bar.refresh()
+                    elif data.get("kind") == "eval":
+                        bar.set_postfix(
+                            state=job["state"] if job else "?",
+                            eval_success=f"{data['success_rate']:.2f}",
+                        )
+    if bar is not None:
+        bar.close()
+    with client(url) as c:
+        job = check(c.get(f"/v1/jobs/{job_id}"))
+    console.print(_job_table([job]))
+    if job["state"] != "succeeded":
+        raise typer.Exit(1)
+
+
+def _parse_mapping(items: list[str] | None) -> dict | None:
+    """``--map observation.state=observation.proprio,observation.object`` -> a mapping."""
+    if not items:
+        return None
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not value:
+            fail(f"--map {item!r}: expected FEATURE=SOURCE[,SOURCE...]")
+        srcs = value.split(",")
+        out[key] = srcs if len(srcs) > 1 else srcs[0]
+    return out
+
+
+def _dataset_table(rows: list[dict]) -> Table:
+    t = Table("id", "name", "task", "episodes", "frames", "success", "mean return", "path")
+    for d in rows:
+        s = d["stats"]
+        succ, ret = s.get("success_rate"), s.get("mean_return")
+        t.add_row(
+            d["id"], d["name"], d["task"], str(s.get("episodes", "-")), str(s.get("frames", "-")),
+            "-" if succ is None else f"{succ:.0%}", "-" if ret is None else f"{ret:.2f}", d["path"],
+        )  # fmt: skip
+    return t
+
+
+@datasets_app.command("import")
+def datasets_import(
+    path: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset root (or .tar/.zip).")],
+    task: Annotated[str, typer.Option(help="Task the dataset is for.")] = "lift",
+    name: Annotated[str | None, typer.Option()] = None,
+    map_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--map",
+            help="FEATURE=SOURCE[,SOURCE...] (repeatable), e.g. "
+            "observation.state=observation.proprio,observation.object",
+        ),
+    ] = None,
+    on_server: Annotated[
+        bool, typer.Option(help="PATH is on the server's disk: import it from there.")
+    ] = False,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """Validate and import a dataset: uploaded as an archive (default), or from the server's
+    disk with --on-server. A refused dataset lists every problem."""
+    import tarfile
+    import tempfile
+
+    mapping = _parse_mapping(map_)
+    with client(url) as c:
+        if on_server:
+            body = {"path": str(path.resolve()), "task": task, "name": name, "mapping": mapping}
+            ds = check(c.post("/v1/datasets", json=body))
+        else:
+            if not path.exists():
+                fail(f"{path}: no such file or directory")
+            with tempfile.TemporaryDirectory() as tmp:
+                archive = path
+                if path.is_dir():
+                    archive = Path(tmp) / f"{path.name}.tar.gz"
+                    with tarfile.open(archive, "w:gz") as t:
+                        t.add(path, arcname=path.name)
+                form = {"task": task, "name": name or path.name}
+                if mapping:
+                    form["mapping"] = json.dumps(mapping)
+                with open(archive, "rb") as f:
+                    c.timeout = 600
+                    ds = check(c.post("/v1/datasets/upload", data=form,
+                                      files={"file": (archive.name, f)}))  # fmt: skip
+    console.print(_dataset_table([ds]))
+
+
+@datasets_app.command("add", hidden=True)
+def datasets_add(
+    path: Annotated[Path, typer.Argument(help="LeRobot dataset root on the server.")],
+    task: Annotated[str, typer.Option(help="Task the dataset is for.")] = "lift",
+    name: Annotated[str | None, typer.Option()] = None,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """Same as `datasets import --on-server`."""
+    datasets_import(path, task, name, None, True, url)
+
+
+@datasets_app.command("list")
+def datasets_list(url: Annotated[str | None, typer.Option(help=URL_HELP)] = None) -> None:
+    """List imported datasets."""
+    with client(url) as c:
+        console.print(_dataset_table(check(c.get("/v1/datasets"))))
+
+
+@datasets_app.command("show")
+def datasets_show(ds_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None):
+    """One dataset, with all its stats."""
+    with client(url) as c:
+        console.print_json(json.dumps(check(c.get(f"/v1/datasets/{ds_id}"))))
+
+
+@datasets_app.command("delete")
+def datasets_delete(
+    ds_id: str, url: Annotated[str | None, typer.Option(help=URL_HELP)] = None
+) -> None:
+    """Delete a dataset (refused while a queued or running job uses it)."""
+    with client(url) as c:
+        check(c.delete(f"/v1/datasets/{ds_id}"))
+    console.print(f"deleted {ds_id}")

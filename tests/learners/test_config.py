@@ -1,0 +1,74 @@
+"""The one job configuration: every level refuses unknown keys by their path, options set
+fields over a file, and the document survives a round trip."""
+
+import json
+
+import pytest
+
+from learners.config import ConfigError, JobConfig, parse_config
+
+
+def test_defaults_and_a_round_trip(tmp_path):
+    cfg = JobConfig(steps=500, seed=4, eval={"every": 100}, learner={"utd_ratio": 2})
+    assert cfg.learner.algo == "sac" and cfg.learner.utd_ratio == 2
+    assert cfg.eval.every == 100 and cfg.eval.final_episodes == 50
+    cfg.save(tmp_path / "job.json")
+    assert JobConfig.load(tmp_path / "job.json") == cfg
+    assert JobConfig(learner={"algo": "bc"}).learner.algo == "bc"
+
+
+@pytest.mark.parametrize(
+    "doc, named",
+    [
+        ({"learner": {"hiden": [8]}}, "learner.hiden: unknown key"),
+        ({"learner": {"algo": "bc", "utd_ratio": 2}}, "learner.utd_ratio: unknown key"),
+        ({"actor": {"batchsize": 8}}, "actor.batchsize: unknown key"),
+        ({"actor": {"safety": {"max": 1}}}, "actor.safety.max: unknown key"),
+        ({"human": {"budgett": 1}}, "human.budgett: unknown key"),
+        ({"eval": {"evry": 1}}, "eval.evry: unknown key"),
+        ({"learning_starts": 5}, "learning_starts: unknown key"),
+        ({"pacing": "fast"}, "pacing:"),
+        ({"task": "nope"}, "unknown task 'nope'"),
+        ({"learner": {"algo": "ppo"}}, "learner:"),
+        ({"eval": {"episodes": 100_000}}, "eval.episodes:"),
+        ({"checkpoint_every": 1}, "checkpoint_every:"),
+        ({"num_actors": 0}, "num_actors:"),
+    ],
+)
+def test_a_bad_key_or_value_is_refused_by_its_path(tmp_path, doc, named):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ConfigError) as e:
+        parse_config(path)
+    assert named in str(e.value) and str(path) in str(e.value)
+
+
+def test_options_set_fields_over_the_file(tmp_path):
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"steps": 9, "eval": {"episodes": 3}, "learner": {"gamma": 0.9}}))
+    cfg = parse_config(path, steps=100, **{"eval.every": 7, "learner.utd_ratio": 4})
+    assert (cfg.steps, cfg.eval.every, cfg.eval.episodes) == (100, 7, 3)
+    assert (cfg.learner.gamma, cfg.learner.utd_ratio) == (0.9, 4)
+    assert parse_config(task="stack").task == "stack"
+
+
+@pytest.mark.parametrize("text, why", [("[1, 2]", "JSON object"), ("{oops", "not JSON")])
+def test_a_file_that_is_not_a_config_is_refused_with_the_reason(tmp_path, text, why):
+    path = tmp_path / "cfg.json"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=why):
+        parse_config(path)
+    with pytest.raises(ConfigError, match="No such file"):
+        parse_config(tmp_path / "missing.json")
+
+
+def test_every_nested_object_of_the_schema_lists_its_properties():
+    """The OpenAPI request schema of POST /v1/jobs is this model's: no free-form object."""
+    schema = JobConfig.model_json_schema()
+    objects = [schema, *schema["$defs"].values()]
+    for obj in objects:
+        assert obj.get("type") == "object" and obj.get("properties"), obj.get("title")
+        assert obj.get("additionalProperties") is False, obj.get("title")
+        for name, prop in obj["properties"].items():
+            assert prop.get("type") != "object" or prop.get("properties"), name
+            assert "description" in prop, (obj.get("title"), name)
