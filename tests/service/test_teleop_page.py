@@ -84,7 +84,14 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
             page.wait_for_function(
                 "document.getElementById('control').textContent.startsWith('HUMAN')"
             )
+            # hold it 2 s, and on until the learner's side has seen 25 of its steps (the actor
+            # ships 64 at a time: a slow machine needs longer)
             page.wait_for_timeout(2000)
+            rows, t_hold = [], time.monotonic()
+            while len(rows) < 25 and time.monotonic() - t_hold < 30:
+                rows += [(b.obs[i], b.action[i], b.episode[i]) for b in sink.drain()
+                         for i in range(b.n) if b.is_intervention[i]]  # fmt: skip
+                page.wait_for_timeout(200)
             page.keyboard.up(key)
             assert page.inner_text("#rtt").endswith("ms")
 
@@ -97,18 +104,20 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
                 "document.getElementById('refused').textContent.includes('send takeover')"
             )
             other.close()
-            rows = [(b.obs[i], b.action[i], b.episode[i]) for b in sink.drain()
-                    for i in range(b.n) if b.is_intervention[i]]  # fmt: skip
+            rows += [(b.obs[i], b.action[i], b.episode[i]) for b in sink.drain()
+                     for i in range(b.n) if b.is_intervention[i]]  # fmt: skip
 
             # closing the page mid-intervention hands control back to the policy
             page.keyboard.down(key)
             page.wait_for_timeout(300)
             page.close()
             browser.close()
-        time.sleep(1.0)
-        sink.drain()
-        time.sleep(1.0)
-        after = [b.is_intervention[i] for b in sink.drain() for i in range(b.n)]
+        # the steps after the page closed: once its hold timed out, the policy's alone (a
+        # batch of 64 may still end with the last human steps, so look at the newest ones)
+        after, t_close = [], time.monotonic()
+        while len(after) < 128 and time.monotonic() - t_close < 60:
+            after += [b.is_intervention[i] for b in sink.drain() for i in range(b.n)]
+            time.sleep(0.2)
     finally:
         sink.close()
         link.close()
@@ -120,7 +129,7 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
     ep = max(set(e for *_, e in rows), key=[e for *_, e in rows].count)
     zs = [o[z] for o, _, e in rows if e == ep]
     assert sign * (zs[-1] - zs[0]) > 0.02, (z_now, zs[0], zs[-1])  # the arm moved by > 2 cm
-    assert after and not any(after)  # the policy drives again
+    assert len(after) >= 128 and not any(after[-64:])  # the policy drives again
 
     # the log: camera frames Foxglove can show, the page's commands and the flags
     with svc.client() as c:
