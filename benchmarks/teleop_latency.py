@@ -28,7 +28,7 @@ import numpy as np
 
 
 def measure(pacing: str, commands: int, workdir: Path) -> dict:
-    from benchmarks.link import Publisher
+    from benchmarks.link_harness import Publisher
     from learners.config import JobConfig
     from robot_io.link import Inbox, Keys, free_port, open_router
     from robot_io.liveness import LivenessMonitor
