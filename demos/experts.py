@@ -75,6 +75,27 @@ class ScriptedExpert:
     def _goto(self, name: str) -> None:
         self.phase = _Phase(name)
 
+    def resume(self, obs: np.ndarray) -> str:
+        """Take over mid-episode from the phase the scene is in (an object already in the
+        hand is carried on, not dropped and grasped again), as a person would; returns that
+        phase. :meth:`reset` instead starts from the first phase."""
+        self.reset()
+        self._goto(self.phase_of(self.spec.split_obs(obs)))
+        return self.phase.name
+
+    def phase_of(self, o: dict[str, np.ndarray]) -> str:
+        """The phase the scene ``o`` is in; the first phase unless a task says otherwise."""
+        return self.phases[0]
+
+    def held(self, o: dict[str, np.ndarray]) -> bool:
+        """Whether the gripper holds the task's object."""
+        return False
+
+    def disturbed(self, o: dict[str, np.ndarray], first: dict[str, np.ndarray]) -> bool:
+        """Whether the scene was knocked out of shape since the episode's first observation
+        ``first`` (a support moved) - a failure that only gets worse."""
+        return False
+
     def _policy(self, o: dict[str, np.ndarray]) -> np.ndarray:
         raise NotImplementedError
 
@@ -147,10 +168,23 @@ class ScriptedExpert:
         return None
 
 
+def holds(eef: np.ndarray, obj: np.ndarray, gripper_qpos: np.ndarray, reach: float = 0.03) -> bool:
+    """The object is between the fingers: within ``reach`` of the end effector, with the
+    fingers closed on it (their gap well under the open 8 cm, well over a closed 0)."""
+    gap = float(gripper_qpos[0] - gripper_qpos[1])
+    return bool(np.linalg.norm(obj - eef) < reach and 0.005 < gap < 0.07)
+
+
 class LiftExpert(ScriptedExpert):
     """Lift: approach above the cube, descend, grasp, lift."""
 
     phases = ("approach", "descend", "grasp", "lift")
+
+    def held(self, o):
+        return holds(o["robot0_eef_pos"], o["cube_pos"], o["robot0_gripper_qpos"])
+
+    def phase_of(self, o):
+        return "lift" if self.held(o) else "approach"
 
     def _policy(self, o):
         if (
@@ -173,6 +207,20 @@ class StackExpert(ScriptedExpert):
     """Stack: pick cube A, carry it above cube B, lower it on top, release, back off."""
 
     phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+
+    def held(self, o):
+        return holds(o["robot0_eef_pos"], o["cubeA_pos"], o["robot0_gripper_qpos"])
+
+    def disturbed(self, o, first):
+        return bool(np.linalg.norm((o["cubeB_pos"] - first["cubeB_pos"])[:2]) > 0.03)
+
+    def phase_of(self, o):
+        if not self.held(o):
+            return "approach"
+        a_pos, b_pos = o["cubeA_pos"], o["cubeB_pos"]
+        if np.linalg.norm((b_pos - a_pos)[:2]) < 0.006 and a_pos[2] > b_pos[2] + 0.04:
+            return "lower"
+        return "carry" if a_pos[2] > b_pos[2] + 0.07 else "lift"
 
     def _policy(self, o):
         a = self._pick(o, o["cubeA_pos"], o["cubeA_quat"])
@@ -222,6 +270,17 @@ class PickPlaceCanExpert(ScriptedExpert):
     ):
         self.goal = np.asarray(goal, dtype=np.float64)
         super().__init__(spec, noise, seed, mistakes)
+
+    def held(self, o):
+        return holds(o["robot0_eef_pos"], o["Can_pos"], o["robot0_gripper_qpos"], reach=0.04)
+
+    def phase_of(self, o):
+        if not self.held(o):
+            return "approach"
+        can, carry_z = o["Can_pos"], self.goal[2] + 0.20
+        if np.linalg.norm((self.goal - can)[:2]) < 0.015:
+            return "lower"
+        return "carry" if can[2] > carry_z - 0.03 else "lift"
 
     def _policy(self, o):
         a = self._pick(o, o["Can_pos"], None, grasp_dz=0.0)

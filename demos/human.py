@@ -10,7 +10,14 @@ scripted expert when the policy is failing, the way a supervisor does in the HIL
 - **leaving the workspace**: at its current velocity the end effector would be within
   ``workspace_margin`` metres of a face of the safety layer's workspace box (or past it)
   at the next step. A margin on the position alone fired on every grasp: lift's cube sits
-  ~2 cm above the box's floor.
+  ~2 cm above the box's floor;
+- **imminent failure**: the object the policy held for ``drop_steps`` steps has left the
+  hand (a cube or a can dropped), or the scene was knocked out of shape (stack's base cube
+  pushed away).
+
+On a takeover the expert continues from the phase the scene is in
+(:meth:`demos.experts.ScriptedExpert.resume`): a cube in the hand is carried on, not
+dropped for a new grasp.
 
 A takeover lasts at most ``takeover_steps`` steps (then control goes back to the policy) and
 is paid from a per-episode budget of intervention steps, ``budget * budget_decay**e`` in the
@@ -56,6 +63,8 @@ class HumanConfig(BaseModel):
     """Intervention steps per episode at the start of training."""
     budget_decay: float = Field(0.99, ge=0, le=1)
     """Budget factor per training episode (0.99: about a third after 100 episodes)."""
+    drop_steps: int = Field(3, ge=1, le=1_000)
+    """Steps the policy must have held the object for its loss to count as a drop."""
     min_budget: int = Field(0, ge=0)
     """The budget never decays below this many steps per episode."""
     noise: float = Field(0.0, ge=0, le=1)
@@ -92,10 +101,12 @@ class SupervisorLogic:
             self.episodes_seen += 1
         self.best, self.best_step = -np.inf, 0
         self.prev_eef: np.ndarray | None = None
+        self.first = self.spec.split_obs(np.asarray(o.obs, dtype=np.float32))
+        self.held_for = 0  # consecutive steps the object has been in the hand
         self.intervening, self.took = False, 0
         self.ep_stats = {
             "episode": o.episode, "budget": self.budget(), "takeovers": 0, "steps": 0,
-            "no_progress": 0, "workspace": 0,
+            "no_progress": 0, "workspace": 0, "dropped": 0, "disturbed": 0,
         }  # fmt: skip
         return done
 
@@ -104,6 +115,15 @@ class SupervisorLogic:
             self.best, self.best_step = o.dense_reward, o.step
         if o.success:
             return None
+        named = self.spec.split_obs(obs)
+        if self.expert.held(named):
+            self.held_for += 1
+        else:
+            dropped, self.held_for = self.held_for >= self.cfg.drop_steps, 0
+            if dropped:
+                return "dropped"
+        if not self.ep_stats["disturbed"] and self.expert.disturbed(named, self.first):
+            return "disturbed"  # once an episode: it does not get undone
         p = obs[self.eef]
         prev, self.prev_eef = self.prev_eef, p
         ahead = p if prev is None else 2 * p - prev
@@ -130,7 +150,7 @@ class SupervisorLogic:
             if why is None or st["steps"] >= st["budget"]:
                 return None, False, finished
             self.intervening, self.took = True, 0
-            self.expert.reset()
+            st["phase"] = self.expert.resume(obs)  # from where the scene is, as a person would
             st["takeovers"] += 1
             st[why] += 1
             self.counters["takeovers"] += 1

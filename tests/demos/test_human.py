@@ -11,6 +11,7 @@ import sys
 from collections import Counter
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from demos.export import export_logs
@@ -123,3 +124,70 @@ def test_scripted_interventions_reach_both_buffers_and_the_log(lift_demos, tmp_p
     # ... and the human's runs export as demonstrations
     ex = export_logs(summary["mcap"], tmp_path / "human-demos", only="interventions")
     assert ex.frames == n and ex.episodes >= 1
+
+
+def _expert_until(env, task_expert, seed, phase):
+    """Run the expert from a reset until it reaches ``phase``: the observation there."""
+    obs = env.reset(seed=seed)
+    task_expert.reset()
+    for _ in range(env.spec.horizon):
+        if task_expert.phase.name == phase:
+            return obs
+        obs = env.step(task_expert.act(obs)).obs
+    raise AssertionError(f"the expert never reached {phase!r}")
+
+
+@pytest.mark.parametrize("task, phase", [("stack", "carry"), ("pick_place_can", "carry")])
+def test_a_takeover_continues_from_the_phase_the_scene_is_in(task, phase):
+    """Mid-carry, the human keeps the object in the hand and finishes the task; started over
+    from the first phase, it would open the gripper and drop it."""
+    from demos.experts import CLOSE, OPEN, make_expert
+
+    env = make_env(task)
+    try:
+        driver = make_expert(env)
+        obs = _expert_until(env, driver, seed=3, phase=phase)
+        human = make_expert(env)
+        assert human.held(env.spec.split_obs(obs))
+        assert human.resume(obs) == phase
+        assert human.act(obs)[6] == CLOSE
+        restarted = make_expert(env)
+        restarted.reset()
+        assert restarted.act(obs)[6] == OPEN  # what a restart from "approach" would do
+        for _ in range(env.spec.horizon):
+            r = env.step(human.act(obs))
+            obs = r.obs
+            if r.terminated or r.truncated:
+                break
+        assert r.success
+    finally:
+        env.close()
+
+
+def test_a_dropped_object_is_an_imminent_failure_the_human_answers():
+    """The policy carries the cube, then opens the gripper: the human takes over ("dropped")
+    and grasps again."""
+    from demos.experts import OPEN, make_expert
+
+    env = make_env("lift")
+    try:
+        driver = make_expert(env)
+        obs = _expert_until(env, driver, seed=4, phase="lift")
+        logic = SupervisorLogic(env.spec, HumanConfig(patience=1000))
+        o = Observation(episode=0, step=0, obs=obs.tolist())
+        took = []
+        for step in range(1, 40):
+            _, intervene, _ = logic.observe(o)
+            took.append(intervene)
+            if intervene:
+                break
+            act = driver.act(obs)
+            if step > 8:  # the policy lets go of the cube it has been holding
+                act[6] = OPEN
+            r = env.step(act)
+            obs = r.obs
+            o = Observation(episode=0, step=step, obs=obs.tolist(), dense_reward=r.dense_reward)
+        assert took[-1] and logic.counters["takeovers.dropped"] == 1, took
+        assert logic.ep_stats["phase"] == "approach"  # the cube is gone: grasp it again
+    finally:
+        env.close()

@@ -1,0 +1,115 @@
+"""The results table's Markdown and curve PNGs (``benchmarks.table``)."""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+LABELS = {"bc": "BC", "sac": "SAC + demos", "sac+human": "SAC + demos + interventions"}
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0%}"
+
+
+def _med(xs: list) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def _steps(xs: list[int | None]) -> str:
+    reached = [x for x in xs if x is not None]
+    per = ", ".join("-" if x is None else f"{x:,}" for x in xs)
+    if len(reached) == len(xs):
+        return f"{statistics.median(xs):,.0f} ({per})"
+    return f"{len(reached)}/{len(xs)} reached ({per})"
+
+
+def row(runs: list[dict]) -> list[str]:
+    """One table row from a method's seeds: medians with the per-seed figures beside them."""
+    finals = [r["final"]["success_rate"] for r in runs]
+    cycles = [r["final"]["cycle_time_s"] for r in runs]
+    method = runs[0]["method"]
+    cells = [
+        LABELS[method],
+        f"**{_pct(_med(finals))}** ({', '.join(_pct(f) for f in finals)})",
+        f"{_pct(_med([r['step0'] for r in runs]))}",
+        "-" if _med(cycles) is None else f"{_med(cycles):.2f}",
+        "n/a (offline)" if method == "bc" else _steps([r["stable_90"] for r in runs]),
+        f"{_med([r['wall_s'] for r in runs]) / 60:.0f} min",
+    ]
+    if method == "sac+human":
+        cells.append(
+            f"{_pct(_med([r['human_share_first'] for r in runs]))} -> "
+            f"{_pct(_med([r['human_share_last'] for r in runs]))}, "
+            f"{_med([r['human_steps'] for r in runs]):,.0f} steps"
+        )
+    else:
+        cells.append("-")
+    return cells
+
+
+HEADER = (
+    "| method | final success, fresh seeds (median; per seed) | step 0 | cycle time (s) | "
+    "env steps to stable 90% (median; per seed) | wall-clock per run | human share of steps "
+    "(first -> last 10%), total |\n|---|---|---|---|---|---|---|"
+)
+
+
+def plot_task(task: str, runs: list[dict], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6), dpi=110)
+    for method in ("sac", "sac+human"):
+        for k, r in enumerate(x for x in runs if x["method"] == method):
+            steps, succ = zip(*r["curve"], strict=True) if r["curve"] else ((), ())
+            color = "tab:blue" if method == "sac" else "tab:orange"
+            ax.plot(steps, succ, color=color, alpha=0.8, marker=".",
+                    label=LABELS[method] if k == 0 else None)  # fmt: skip
+    bc = [r["final"]["success_rate"] for r in runs if r["method"] == "bc"]
+    if bc:
+        ax.axhline(statistics.median(bc), color="grey", ls=":", label="BC (median, fresh seeds)")
+    ax.axhline(0.9, color="grey", lw=0.6, ls="--")
+    ax.set(xlabel="env steps", ylabel="eval success", ylim=(-0.02, 1.02), title=task)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = out / f"results_{task}.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(results: list[dict], verified: dict, args, img_dir: Path) -> str:
+    """The Markdown of the table (one section per task) and a PNG per task in ``img_dir``."""
+    img_dir.mkdir(parents=True, exist_ok=True)
+    lines = ["# Results", ""]
+    lines.append(
+        "HIL-SERL's Table 1 in simulation, produced by one command through the real system "
+        "(`python -m benchmarks.table`): the SAC rows are jobs submitted to the service over "
+        "REST, robot, actor, learner, recorder and simulated human as separate processes over "
+        "zenoh. 20 noisy scripted demos per task (the same for every method); medians of the "
+        "seeds with the per-seed figures beside them; state observations; this 2-core CPU."
+    )
+    lines.append("")
+    for task in dict.fromkeys(r["task"] for r in results):
+        runs = [r for r in results if r["task"] == task]
+        seeds = sorted({r["seed"] for r in runs})
+        lines += [f"## {task}", "", f"Seeds {', '.join(map(str, seeds))}.", "", HEADER]
+        for method in ("bc", "sac", "sac+human"):
+            m = [r for r in runs if r["method"] == method]
+            if m:
+                lines.append("| " + " | ".join(row(m)) + " |")
+        png = plot_task(task, runs, img_dir)
+        lines += ["", f"![{task} curves]({png.name if img_dir == Path('.') else png})", ""]
+        if task in verified:
+            v = verified[task]
+            lines.append(
+                f"`hilserve logs verify` on job {v['job']}'s log: "
+                f"{'passed' if v['ok'] else 'FAILED'} ({v['summary']})."
+            )
+            lines.append("")
+    return "\n".join(lines) + "\n"
