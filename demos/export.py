@@ -25,8 +25,7 @@ from demos.dataset import (
     lerobot_features,
     skip_empty_image_embedding,
 )
-from robot_io.logs import LogFiles, spec_setting
-from robot_io.messages import DecodeError, TransitionBatch, decode
+from robot_io.logs import LogFiles, spec_setting, transition_batches
 from robot_io.tasks import get_task
 from robot_io.transitions import Transitions
 
@@ -67,21 +66,13 @@ class LogTransitions:
 
 
 def read_log_transitions(paths) -> LogTransitions:
-    batches: dict[tuple[int, int], TransitionBatch] = {}
     logs = LogFiles(paths)
-    for m in logs:
-        if not m.topic.endswith("/transitions"):
-            continue
-        try:
-            b = decode(TransitionBatch, m.data)
-        except DecodeError:
-            continue  # the learner dropped it too
-        batches[(b.actor, b.first)] = b
+    batches = transition_batches(logs)
     task = spec_setting(logs.job_spec, "task")
     cols: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated",
                                              "truncated", "is_intervention", "episode", "step")}  # fmt: skip
     actors: list[int] = []
-    for b in batches.values():
+    for b in batches:
         for k in cols:
             cols[k].extend(getattr(b, k))
         actors.extend([b.actor] * b.n)

@@ -120,9 +120,29 @@ def _feature_problems(features: dict, spec: TaskSpec, mapping: Mapping | None) -
     return problems
 
 
-def read_columns(root: Path, keys: list[str], problems: list[str]) -> dict[str, np.ndarray] | None:
-    """The data columns ``keys`` of every parquet file, in file order; None if any file is
-    unreadable (each one is a problem)."""
+MAX_COLUMN_BYTES = 1 << 30
+"""The most one parquet file's needed columns may unpack to (from its metadata, checked
+before anything is read): a small, highly compressed file cannot fill the memory."""
+
+
+def _unpacked_bytes(meta, keys: list[str]) -> int:
+    """What the columns ``keys`` (and their nested leaves) of a parquet file unpack to."""
+    total = 0
+    for g in range(meta.num_row_groups):
+        rg = meta.row_group(g)
+        for c in range(rg.num_columns):
+            col = rg.column(c)
+            if col.path_in_schema.split(".")[0] in keys:
+                total += col.total_uncompressed_size
+    return total
+
+
+def read_columns(
+    root: Path, keys: list[str], problems: list[str], limit: int = MAX_COLUMN_BYTES
+) -> dict[str, np.ndarray] | None:
+    """The data columns ``keys`` of every parquet file, in file order, and only those: a
+    file's metadata is read first, and one whose columns would unpack to more than ``limit``
+    bytes is refused unread. None if any file is unreadable (each one is a problem)."""
     import pyarrow.parquet as pq
 
     files = sorted((root / "data").glob("**/*.parquet"))
@@ -133,13 +153,18 @@ def read_columns(root: Path, keys: list[str], problems: list[str]) -> dict[str, 
     for f in files:
         rel = f.relative_to(root)
         try:
-            table = pq.read_table(f)
+            pf = pq.ParquetFile(f)
+            names = pf.schema_arrow.names
+            lacking = [k for k in keys if k not in names]
+            if lacking:
+                problems.append(f"{rel}: columns {lacking} are missing")
+                continue
+            if (n := _unpacked_bytes(pf.metadata, keys)) > limit:
+                problems.append(f"{rel}: its columns unpack to {n} bytes (limit {limit})")
+                continue
+            table = pf.read(columns=keys)
         except Exception as e:  # truncated or not parquet at all
             problems.append(f"{rel}: unreadable parquet file ({type(e).__name__}: {e})")
-            continue
-        lacking = [k for k in keys if k not in table.column_names]
-        if lacking:
-            problems.append(f"{rel}: columns {lacking} are missing")
             continue
         for k in keys:
             parts[k].append(_column(table, k, None))

@@ -116,7 +116,17 @@ class Actor:
         )  # fmt: skip
         # weights that arrive while a step is under way wake its wait and are swapped in
         # there, while the arm moves, instead of after the step
-        self.slot = PolicySlot(session, keys, self.counters, on_arrival=self.robot.wake)
+        self.slot = PolicySlot(
+            session, keys, self.counters, on_arrival=self.robot.wake, accept=self._fits
+        )
+        # the only actor this job's weights may build: the learner's shape for this task
+        lc = job.learner
+        self._expected = build_actor({
+            "kind": "tanh_gaussian", "obs_dim": self.spec.obs_dim,
+            "action_dim": self.spec.action_dim, "hidden": list(lc.hidden),
+            "layer_norm": getattr(lc, "actor_layer_norm", False),
+        })  # fmt: skip
+        self._shapes = {k: tuple(v.shape) for k, v in self._expected.state_dict().items()}
         self.tr_pub = session.declare_publisher(
             keys.transitions, congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -139,6 +149,7 @@ class Actor:
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
         self._batch: TransitionBatch | None = None
         self._seq = Counter()
+        self._stop: threading.Event | None = None  # run()'s: an episode ends early on it
 
     # -- plumbing -----------------------------------------------------------------------
     def _next_seq(self, what: str) -> int:
@@ -155,6 +166,21 @@ class Actor:
             values=values,
         )
         self.metrics_pub.put(encode(msg))
+
+    def _fits(self, msg: PolicyWeights) -> bool:
+        """Weights are built only when they are the job's actor: its configuration, every
+        tensor of its shape, all finite (checked where they arrive, before they are kept)."""
+        from safetensors.torch import load
+
+        if msg.config != self._expected.config():
+            return False
+        try:
+            tensors = load(msg.data)
+        except Exception:  # not safetensors: whatever the library raises
+            return False
+        return {k: tuple(v.shape) for k, v in tensors.items()} == self._shapes and all(
+            bool(torch.isfinite(v).all()) for v in tensors.values()
+        )
 
     def maybe_swap(self) -> None:
         got = self.slot.take_timed(self.version)
@@ -224,6 +250,8 @@ class Actor:
         label: str | None = None
         while True:
             self.presence.beat()
+            if self._stop is not None and self._stop.is_set():
+                break  # shutting down: the episode ends here, its transitions are sent
             events = self.teleop.poll(episode, o.step)
             if train and not self.realtime:  # a human in the loop: wait for its answer
                 events += self.teleop.wait_answer(episode, o.step)
@@ -336,6 +364,7 @@ class Actor:
 
     def run(self, stop: threading.Event) -> dict:
         cfg, job = self.cfg, self.job
+        self._stop = stop
         if cfg.wait_for_policy:
             self.presence.beat("waiting_policy")
             if not self.wait_policy(stop, timeout=cfg.policy_timeout_s):

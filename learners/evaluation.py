@@ -10,6 +10,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from robot_io.tasks import EVAL_SEED_BASE, TaskEnv
 
@@ -34,6 +35,28 @@ class EvalResult:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+class EvalRow(BaseModel):
+    """An evaluation as an actor reports it over the link (its metrics row's values): what
+    the runner and the learner believe before they record it or export a policy for it."""
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+
+    success_rate: float = Field(ge=0, le=1)
+    mean_return: float
+    mean_length: float = Field(ge=0, le=1_000_000)
+    cycle_time_s: float | None = Field(None, ge=0)
+    episodes: int = Field(ge=1, le=100_000)
+    policy_version: int = Field(ge=0)
+
+    @classmethod
+    def check(cls, values: dict) -> EvalRow | None:
+        """The row, or None when its values are not a believable evaluation."""
+        try:
+            return cls.model_validate(values)
+        except ValidationError:
+            return None
 
 
 def summarize(episodes: list[Episode], control_freq: float) -> EvalResult:

@@ -10,7 +10,12 @@
   answers queries for the current ones;
 - exports ``policy_best/`` from the actors' evaluation rows, which name the version they ran;
 - checkpoints every ``checkpoint_every`` env steps and on shutdown, and resumes from the
-  latest checkpoint with the same weights version.
+  latest checkpoint with the same weights version;
+- loses no recorded work: a restarted learner (after a crash, a ``kill -9``, a service
+  restart) refills its buffers from the job's MCAP log with every transition recorded after
+  its checkpoint, interventions included, before it trains on (:meth:`Learner.refill`); a
+  gap in an actor's numbering (batches sent while no learner listened) waits ``GAP_WAIT_S``
+  for the recorder's next flush and is filled from the log too, before it counts as lost.
 """
 
 from __future__ import annotations
@@ -26,14 +31,19 @@ import zenoh
 
 from learners.config import JobConfig
 from learners.core import LearnerCore
+from learners.evaluation import EvalRow
 from robot_io.link import Inbox, Keys
 from robot_io.liveness import Presence
+from robot_io.logs import LogFiles, transition_batches
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
 
 RECENT_VERSIONS = 32
 """Published versions whose weights the learner keeps for ``policy_best/`` (~290 KB each)."""
 TRAIN_LOG_EVERY = 250
 """Updates between two published ``train`` metrics rows."""
+GAP_WAIT_S = 3.0
+"""How long batches behind a gap wait for the log to fill it: the recorder closes a chunk
+every 2 s (``flush_every_s``)."""
 
 
 def actor_bytes(actor: torch.nn.Module) -> bytes:
@@ -78,6 +88,9 @@ class Learner:
         self.next_index: dict[int, int] = {int(k): v for k, v in link.get("next_index", {}).items()}
         self.published_at = (-1, -1)
         self._seq = 0
+        self.logs = self.out / "logs"
+        self._held: list[TransitionBatch] = []  # live batches behind a gap, waiting on the log
+        self._gap_since = 0.0
 
     @property
     def sac(self):
@@ -136,10 +149,15 @@ class Learner:
     def take_evals(self) -> None:
         """Record the actors' evaluations; export the best version evaluated so far."""
         for m in self.evals.drain():
-            v = m.values.get("policy_version")
-            if m.row != "eval" or not isinstance(v, int) or v not in self._recent:
+            if m.row != "eval":
                 continue
-            self.core.record_eval({**m.values, "step": m.step}, weights=self._recent[v])
+            row = EvalRow.check(m.values)
+            if row is None or row.policy_version not in self._recent or m.step < 0:
+                self.counters["dropped.eval"] += 1  # not a version this learner published
+                continue
+            self.core.record_eval(
+                {**m.values, "step": m.step}, weights=self._recent[row.policy_version]
+            )
 
     def metrics(self, row: str, **values) -> None:
         self._seq += 1
@@ -170,6 +188,36 @@ class Learner:
             return
         self.core.add(tr)
 
+    def refill(self) -> int:
+        """Ingest every transition the job's log holds beyond what this learner has (each
+        actor's numbering tells); returns how many."""
+        files = sorted(self.logs.glob("*.mcap")) if self.logs.is_dir() else []
+        before = self.transitions
+        for b in transition_batches(LogFiles(files)) if files else ():
+            if b.first + b.n > self.next_index.get(b.actor, 0):
+                self.ingest(b)
+        self.counters["refilled"] += self.transitions - before
+        return self.transitions - before
+
+    def take(self, batch: TransitionBatch) -> None:
+        """A batch from the link: ingested, or held behind a gap in its actor's numbering
+        until the log can fill it (:data:`GAP_WAIT_S`)."""
+        if not self._held and batch.first <= self.next_index.get(batch.actor, 0):
+            self.ingest(batch)
+            return
+        if not self._held:
+            self._gap_since = time.monotonic()
+        self._held.append(batch)
+
+    def release_held(self, force: bool = False) -> None:
+        """Fill the gap from the log, then ingest the held batches (what is still missing
+        counts as lost)."""
+        if self._held and (force or time.monotonic() - self._gap_since > GAP_WAIT_S):
+            self.refill()
+            held, self._held = sorted(self._held, key=lambda b: (b.actor, b.first)), []
+            for b in held:
+                self.ingest(b)
+
     # -- loop ---------------------------------------------------------------------------
     def pretrain(self) -> None:
         self.presence.beat("pretraining")
@@ -181,6 +229,7 @@ class Learner:
     def run(self, stop: threading.Event) -> None:
         if not self.core.pretrained:
             self.pretrain()
+        self.refill()  # what was recorded after the checkpoint (a restart loses none of it)
         self.publish(new_version=self.version == 0)  # a resumed learner keeps its version
         self.presence.beat("running")
         t_up = 0.0
@@ -189,13 +238,14 @@ class Learner:
             self.serve_queries()
             self.take_evals()
             for b in self.inbox.drain():
-                self.ingest(b)
+                self.take(b)
+            self.release_held()
             if self.core.due() <= 0:
                 if self.published_at != (self.updates, self.transitions):
                     self.publish()
                 b = self.inbox.get(timeout=0.05)
                 if b is not None:
-                    self.ingest(b)
+                    self.take(b)
                 continue
             t = time.perf_counter()
             stats = self.core.update(metrics=(self.updates + 1) % TRAIN_LOG_EVERY == 0)
@@ -216,6 +266,7 @@ class Learner:
                 self.checkpoint()
 
     def finish(self) -> None:
+        self.release_held(force=True)
         self.take_evals()
         self.checkpoint()
         self.core.export(version=self.version)

@@ -170,10 +170,15 @@ class RobotClient:
 class PolicySlot:
     """Keeps only the newest :class:`PolicyWeights` that arrived (decoded in the callback)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, counters: Counter, on_arrival=None):
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, counters: Counter, on_arrival=None, accept=None
+    ):
         self.counters = counters
         self.on_arrival = on_arrival
         """Called (in zenoh's callback thread, without the lock) when newer weights arrive."""
+        self.accept = accept
+        """``accept(msg) -> bool``: weights that do not fit the job's actor are dropped and
+        counted (``dropped.policy_weights.unfit``), never kept as the newest."""
         self._lock = threading.Lock()
         self._latest: PolicyWeights | None = None
         self._arrived = 0.0
@@ -192,6 +197,10 @@ class PolicySlot:
     def offer(self, payload: bytes) -> None:
         msg, _ = decode_counted(PolicyWeights, payload, self.counters)
         if msg is None:
+            return
+        if self.accept is not None and not self.accept(msg):
+            self.counters["dropped"] += 1
+            self.counters["dropped.policy_weights.unfit"] += 1
             return
         with self._lock:
             newer = self._latest is None or msg.version > self._latest.version

@@ -7,6 +7,8 @@ the token stays, ``stopped`` when the process said so before leaving."""
 from __future__ import annotations
 
 import os
+import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -28,6 +30,10 @@ def process_usage() -> dict[str, int]:
         "cpu_ms": int((ru.ru_utime + ru.ru_stime) * 1e3),
         "ctx_switches": ru.ru_nvcsw + ru.ru_nivcsw,
     }
+
+
+MAX_PERIOD_S = 5.0
+"""The longest heartbeat period the monitor believes."""
 
 
 class Presence:
@@ -158,7 +164,9 @@ class LivenessMonitor:
                 return "stopped" if stopped else "dead"
             if p.last_beat is None:
                 return "starting"
-            period = p.heartbeat.period_s if p.heartbeat else 0.5
+            # a heartbeat's own period counts up to MAX_PERIOD_S: a process (or a forged
+            # heartbeat) that claims beats hours apart cannot hide a hang that long
+            period = min(p.heartbeat.period_s, MAX_PERIOD_S) if p.heartbeat else 0.5
             if time.monotonic() - p.last_beat > max(self.hang_after_s, 4 * period):
                 return "hung"
             return "alive"
@@ -174,3 +182,23 @@ class LivenessMonitor:
     def close(self) -> None:
         self._live.undeclare()
         self._beats.close()
+
+
+DIE_WITH_PARENT = "HILSERVE_DIE_WITH_PARENT"
+"""Set (to the runner's pid) in the environment of every process the runner starts: the
+process asks the kernel for a SIGTERM when the runner's thread that started it ends
+(:func:`die_with_parent`), so no job process outlives its supervisor."""
+
+
+def die_with_parent() -> None:
+    """Linux: SIGTERM this process when its parent goes (``PR_SET_PDEATHSIG``), if the
+    runner asked for it; exit at once if the parent is gone already."""
+    expected = os.environ.get(DIE_WITH_PARENT)
+    if not expected or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    if os.getppid() != int(expected):  # it died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)

@@ -19,6 +19,8 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
+from robot_io.messages import DecodeError, TransitionBatch, decode
+
 
 @dataclass(frozen=True)
 class LogMessage:
@@ -96,3 +98,19 @@ class LogFiles:
             if reader.truncated:
                 self.truncated[p] = reader.reason or "truncated"
             self.job_spec = self.job_spec or reader.job_spec()
+
+
+def transition_batches(logs: LogFiles) -> list[TransitionBatch]:
+    """The :class:`TransitionBatch` messages of a job's log (those that decode), one per
+    ``(actor, first)`` (a batch resent is logged twice), in each actor's numbering order:
+    what the learner trained on, for warm starts, exports and a restarted learner."""
+    batches: dict[tuple[int, int], TransitionBatch] = {}
+    for m in logs:
+        if not m.topic.endswith("/transitions"):
+            continue
+        try:
+            b = decode(TransitionBatch, m.data)
+        except DecodeError:
+            continue  # the learner dropped it too
+        batches[(b.actor, b.first)] = b
+    return [batches[k] for k in sorted(batches)]

@@ -4,7 +4,10 @@
   first :class:`Observation`, which is also published on ``robot/<i>/obs`` so the log holds it);
 - executes :class:`ActionCommand` messages from ``robot/<i>/cmd``;
 - publishes an :class:`Observation` (with the executed action, reward, success, flags) after
-  every step.
+  every step;
+- enforces its own safety, whoever sent a command: every command passes the task's
+  :class:`SafetyLayer` (workspace box, per-step limits) here too, as a real arm's driver
+  keeps its own limits; the clips are counted (``safety.*``) in its heartbeat.
 
 Pacing: ``lockstep`` steps once per command (command ``step`` must be the next step of the
 current episode; stale ones are dropped and counted) - fast training. ``realtime`` steps at
@@ -40,6 +43,7 @@ from robot_io.messages import (
     encode,
     floats,
 )
+from robot_io.safety import SafetyConfig, SafetyLayer
 from robot_io.tasks import TaskEnv, make_env
 
 Pacing = Literal["lockstep", "realtime"]
@@ -57,10 +61,12 @@ class RobotServer:
         counters: Counter | None = None,
         camera_hz: float = 0.0,
         camera: str = "agentview",
+        safety: SafetyConfig | None = None,
     ):
         """``camera_hz`` > 0: publish a PNG frame from ``camera`` on ``robot/<i>/camera`` at
         most this often (the env needs ``offscreen``; a 128x128 software-EGL render costs
-        tens of ms here, so it is off by default)."""
+        tens of ms here, so it is off by default). ``safety``: the robot's own limits (the
+        task's workspace box and no per-step limit below the action space's by default)."""
         if pacing not in ("lockstep", "realtime"):
             raise ValueError(f"pacing must be lockstep or realtime, not {pacing!r}")
         self.env, self.index, self.pacing = env, index, pacing
@@ -75,7 +81,8 @@ class RobotServer:
         self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
         self.held_seq = -1
         self._applied_seq, self.applied_ns = -1, 0
-        self.low, self.high = self.spec.action_bounds()
+        self.safety = SafetyLayer(self.spec, safety, self.counters)
+        self.obs: np.ndarray | None = None  # the newest observation: where the arm is
         self._pub = session.declare_publisher(
             keys.obs(index), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -119,7 +126,7 @@ class RobotServer:
             query.reply_err(err.encode())
             query.drop()
             return
-        obs = self.env.reset(seed=req.seed)
+        obs = self.obs = self.env.reset(seed=req.seed)
         self.episode, self.seed, self.done = req.episode, req.seed, False
         self.held = np.zeros(self.spec.action_dim, dtype=np.float32)
         self.held_seq = -1
@@ -150,15 +157,13 @@ class RobotServer:
         if self.pacing == "lockstep" and cmd.step != self.env.t + 1:
             self.counters["stale_cmd"] += 1
             return None
-        clipped = np.clip(a, self.low, self.high)
-        if not np.array_equal(clipped, a):
-            self.counters["cmd_clipped"] += 1
-        self.held, self.held_seq = clipped, cmd.seq
+        self.held, self.held_seq = self.safety(self.obs, a), cmd.seq
         return cmd
 
     def _step(self, substep=None) -> None:
         t = time.perf_counter()
         r = self.env.step(self.held, substep)
+        self.obs = r.obs
         self.counters["env_step_us"] += int((time.perf_counter() - t) * 1e6)
         self.done = bool(r.terminated or r.truncated)
         self.counters["steps"] += 1

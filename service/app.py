@@ -1,5 +1,6 @@
-"""The FastAPI application: routers under /v1, bearer-token auth, request size limits,
-and the supervisor's lifetime tied to the app's."""
+"""The FastAPI application: routers under /v1, bearer-token auth, the HTTP guards (body
+size on the stream, Host, Origin: :mod:`service.guards`), and the supervisor's lifetime tied
+to the app's."""
 
 from __future__ import annotations
 
@@ -8,15 +9,17 @@ from contextlib import asynccontextmanager
 from typing import Annotated
 
 from fastapi import Depends, FastAPI, HTTPException, Request
-from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from service.guards import Guards
 from service.routers import datasets, health, jobs, teleop
 from service.settings import Settings
 from service.store import open_store
 from service.supervisor import Supervisor
 
 _bearer = HTTPBearer(auto_error=False)
+UPLOAD = "/v1/datasets/upload"
+"""The one route whose body is a dataset archive (``max_upload_bytes``), not JSON."""
 
 
 def _auth(
@@ -53,15 +56,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Human-in-the-loop RL jobs: robot, actor, learner and recorder over zenoh.",
     )  # fmt: skip
 
-    @app.middleware("http")
-    async def limit_body(request: Request, call_next):
-        size = request.headers.get("content-length")
-        limit = settings.max_body_bytes
-        if request.url.path == "/v1/datasets/upload":  # streamed to disk, counted there too
-            limit = settings.max_upload_bytes
-        if size is not None and size.isdigit() and int(size) > limit:
-            return JSONResponse({"detail": f"request body over {limit} bytes"}, 413)
-        return await call_next(request)
+    def limit_for(path: str) -> int:
+        return settings.max_upload_bytes if path == UPLOAD else settings.max_body_bytes
+
+    origins = set(settings.trusted_origins) if settings.trusted_origins is not None else None
+    app.add_middleware(Guards, limit_for=limit_for, hosts=settings.hosts(), origins=origins)
 
     for r in (jobs.router, datasets.router, health.router):
         app.include_router(r, dependencies=[Depends(_auth)])

@@ -14,6 +14,7 @@ A process that dies or hangs is reported within a few seconds (``events`` in
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -22,17 +23,67 @@ import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from learners.config import JobConfig
-from learners.evaluation import steps_to_threshold
+from learners.evaluation import EvalRow, steps_to_threshold
 from learners.metrics import MetricsLog
 from robot_io import cpus
 from robot_io.cpus import Placement
 from robot_io.link import Inbox, Keys, free_port, is_loopback, open_router
-from robot_io.liveness import LivenessMonitor
+from robot_io.liveness import DIE_WITH_PARENT, LivenessMonitor
 from robot_io.messages import Metrics
+
+METRIC_ROLES = ("actor", "learner", "human")
+"""The roles whose metrics rows the runner writes to metrics.jsonl."""
+STEP_SLACK = 100
+"""A metrics row's step is believed up to this many times the job's budget (a simulated
+human counts evaluation observations too); beyond, it is dropped as absurd."""
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a sibling file and a rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_pids(run_dir: Path) -> dict[str, int]:
+    """The processes a runner recorded in ``pids.json`` ({} for a missing, half-written or
+    foreign file: a service must start whatever it finds there)."""
+    try:
+        doc = json.loads((Path(run_dir) / "pids.json").read_text())
+        pids = doc["pids"] if isinstance(doc, dict) and "pids" in doc else doc
+        return {str(k): int(v) for k, v in pids.items()}
+    except (OSError, ValueError, TypeError, AttributeError, KeyError):
+        return {}
+
+
+def stop_leftovers(run_dir: Path, job: str, grace_s: float = 10.0) -> int:
+    """Stop the processes a previous runner of ``job`` left (checked by their command
+    line, so a reused pid is spared): SIGTERM, then SIGKILL for those still there after
+    ``grace_s``. Returns how many there were."""
+    mine = []
+    for pid in read_pids(run_dir).values():
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if job in cmdline.split("\0"):
+            mine.append(pid)
+    for pid in mine:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in mine):
+        time.sleep(0.1)
+    for pid in mine:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    (Path(run_dir) / "pids.json").unlink(missing_ok=True)
+    return len(mine)
 
 
 def new_job_id() -> str:
@@ -174,11 +225,13 @@ class JobRunner:
 
     def _spawn(self, name: str, argv: list[str]) -> None:
         out = open(self.dir / "logs" / f"{name.replace('/', '-')}.log", "ab")  # noqa: SIM115
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1",
+               DIE_WITH_PARENT: str(os.getpid())}  # fmt: skip
         self.procs[name] = subprocess.Popen(
             argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         out.close()
+        self._write_pids()  # before the next spawn: a crash now leaves no process unrecorded
         self.event("spawned", process=name, pid=self.procs[name].pid)
 
     def _wait_alive(self, name: str) -> None:
@@ -213,8 +266,10 @@ class JobRunner:
 
     # -- main loop ----------------------------------------------------------------------
     def _write_pids(self) -> None:
+        """``pids.json`` (atomically: a reader never sees half of it): this job's live
+        processes, for a service that restarts after a crash to stop (:func:`stop_leftovers`)."""
         pids = {n: p.pid for n, p in self.procs.items() if p.poll() is None}
-        (self.dir / "pids.json").write_text(json.dumps(pids))
+        write_atomic(self.dir / "pids.json", json.dumps({"job": self.job, "pids": pids}))
 
     def run(self) -> RunResult:
         self.place = placement(self.spec, self.endpoint) if self.allow_placement else None
@@ -245,10 +300,17 @@ class JobRunner:
         self.router = self._router_given or open_router(self.endpoint)
         self.log = MetricsLog(self.dir / "metrics.jsonl")
         self.monitor = LivenessMonitor(self.router, self.keys, hang_after_s=self.hang_after_s)
-        self.metrics_in = Inbox(self.router, f"{self.keys.root}/metrics/**", Metrics)
+        # one inbox per role's key: a row's role is the key it came on (the link's access
+        # control lets only that role put there), not what its sender wrote in it
+        self.metrics_counters: Counter = Counter()
+        self.metrics_in = {
+            role: Inbox(self.router, self.keys.metrics(role), Metrics, self.metrics_counters)
+            for role in METRIC_ROLES
+        }
         spec_path = self.dir / "job.json"
         self.spec.save(spec_path)
         (self.dir / "job_id").write_text(self.job)
+        self._write_pids()  # before the first spawn
         t0 = time.time()
         bar = None
         reason: str | None = None
@@ -282,7 +344,8 @@ class JobRunner:
             self._drain_metrics(None)
             self._note_heartbeats()
             summary = self._summary(reason, time.time() - t0)
-            self.metrics_in.close()
+            for inbox in self.metrics_in.values():
+                inbox.close()
             self.monitor.close()
             self.log.close()
             if self._router_given is None:
@@ -290,23 +353,44 @@ class JobRunner:
             (self.dir / "pids.json").unlink(missing_ok=True)
         return RunResult(reason is None, reason, summary)
 
+    def _accept(self, m: Metrics) -> bool:
+        """Whether a metrics row is believable; the others are dropped and counted
+        (``dropped.metrics.<why>``) and never reach metrics.jsonl or the job's evaluations."""
+        why = None
+        if not 0 <= m.step <= STEP_SLACK * self.spec.steps * self.spec.num_actors:
+            why = "step"
+        elif not 0 <= m.index < self.spec.num_actors:
+            why = "index"
+        elif m.row == "eval" and m.role == "actor" and EvalRow.check(m.values) is None:
+            why = "eval"
+        if why is not None:
+            self.metrics_counters["dropped"] += 1
+            self.metrics_counters[f"dropped.metrics.{why}"] += 1
+        return why is None
+
     def _drain_metrics(self, bar) -> None:
-        for m in self.metrics_in.drain():
-            # the row's own fields win over values of the same name (a sender cannot forge them)
-            self.log.write(m.row, m.step, **{**m.values, "role": m.role, "index": m.index})
-            if m.role == "actor" and m.row == "eval":
-                self.evals.append({"step": m.step, **m.values})
-            if m.role == "actor" and m.row == "episode":
-                self.on_update("progress", env_steps=m.step)
-            if bar is not None and m.role == "actor" and m.row == "episode":
-                bar.n = max(bar.n, m.step)
-                last = self.evals[-1]["success_rate"] if self.evals else None
-                bar.set_postfix(
-                    eval_success="-" if last is None else f"{last:.2f}",
-                    version=m.values.get("policy_version"),
-                    refresh=False,
-                )
-                bar.refresh()
+        for role, inbox in self.metrics_in.items():
+            for m in inbox.drain():
+                m.role = role
+                if self._accept(m):
+                    self._take_metrics(m, bar)
+
+    def _take_metrics(self, m: Metrics, bar) -> None:
+        # the row's own fields win over values of the same name (a sender cannot forge them)
+        self.log.write(m.row, m.step, **{**m.values, "role": m.role, "index": m.index})
+        if m.role == "actor" and m.row == "eval":
+            self.evals.append({"step": m.step, **m.values})
+        if m.role == "actor" and m.row == "episode":
+            self.on_update("progress", env_steps=m.step)
+        if bar is not None and m.role == "actor" and m.row == "episode":
+            bar.n = max(bar.n, m.step)
+            last = self.evals[-1]["success_rate"] if self.evals else None
+            bar.set_postfix(
+                eval_success="-" if last is None else f"{last:.2f}",
+                version=m.values.get("policy_version"),
+                refresh=False,
+            )
+            bar.refresh()
 
     def _note_heartbeats(self) -> None:
         for name in self.procs:
@@ -377,7 +461,7 @@ class JobRunner:
             "evals": self.evals,
             "lost_transitions": learner.get("lost"),
             "exit_codes": {n: p.returncode for n, p in self.procs.items()},
-            "runner_counters": dict(self.monitor.counters + self.metrics_in.counters),
+            "runner_counters": dict(self.monitor.counters + self.metrics_counters),
             "heartbeats": self.last_heartbeats,
             "mcap": sorted(str(p) for p in (self.dir / "logs").glob("*.mcap")),
             "events": self.events,

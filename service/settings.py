@@ -34,8 +34,24 @@ class Settings(BaseSettings):
     """Largest dataset archive upload, and the most it may unpack to."""
     start_jobs: bool = True
     """False: accept and queue jobs but start none (maintenance; the API fuzz test)."""
+    trusted_hosts: list[str] | None = None
+    """Host names the API answers to (a JSON list; ``["*"]``: any). Default: loopback and
+    ``host``, unless it is 0.0.0.0 or :: (then set this, or the API answers no name but
+    loopback), so a web page cannot reach the API through DNS rebinding."""
+    trusted_origins: list[str] | None = None
+    """Origins a browser may call the API and the teleop WebSocket from (a JSON list of
+    ``scheme://host:port``). Default: http(s) on any trusted host."""
     max_restarts: int = Field(3, ge=0)
     """Restarts of a crashed robot or actor (learner: from its checkpoint) per job."""
+
+    def hosts(self) -> set[str]:
+        """The host names of :attr:`trusted_hosts` (or the loopback default)."""
+        from service.guards import LOOPBACK
+
+        if self.trusted_hosts is not None:
+            return set(self.trusted_hosts)
+        wild = self.host in ("0.0.0.0", "::", "")
+        return set(LOOPBACK) | (set() if wild else {self.host})
 
     @property
     def db_url(self) -> str:

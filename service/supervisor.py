@@ -11,39 +11,15 @@
 
 from __future__ import annotations
 
-import json
-import os
-import signal
 import threading
 import time
 from pathlib import Path
 
 from learners.config import JobConfig
 from robot_io.link import open_router
-from service.runner import JobRunner
+from service.runner import JobRunner, stop_leftovers
 from service.settings import Settings
 from service.store import JobState, Store
-
-
-def _kill_leftovers(run_dir: Path, job_id: str) -> int:
-    """Kill processes a previous service left for this job (checked by their command line)."""
-    f = run_dir / "pids.json"
-    if not f.exists():
-        return 0
-    killed = 0
-    for pid in json.loads(f.read_text()).values():
-        try:
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if job_id in cmdline:
-            try:
-                os.kill(pid, signal.SIGKILL)
-                killed += 1
-            except ProcessLookupError:
-                pass
-    f.unlink(missing_ok=True)
-    return killed
 
 
 class Supervisor:
@@ -88,7 +64,7 @@ class Supervisor:
 
     def reconcile(self) -> None:
         for job in self.store.jobs_in({JobState.starting, JobState.running}):
-            killed = _kill_leftovers(Path(job.run_dir), job.id)
+            killed = stop_leftovers(Path(job.run_dir), job.id)
             if job.restarts >= self.settings.max_restarts:
                 self.store.update_job(
                     job.id, state=JobState.failed, finished_at=time.time(),
@@ -97,7 +73,7 @@ class Supervisor:
                 continue
             self.store.update_job(
                 job.id, state=JobState.queued, restarts=job.restarts + 1,
-                reason=f"requeued to resume after a service restart ({killed} leftover processes killed)",
+                reason=f"requeued to resume after a service restart ({killed} leftover processes stopped)",
             )  # fmt: skip
 
     def wake(self) -> None:

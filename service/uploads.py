@@ -39,13 +39,21 @@ def _check_name(name: str) -> None:
         raise BadArchive(f"archive member {name!r} points outside the dataset directory")
 
 
-def extract(archive: Path, dest: Path, limit: int) -> Path:
+MAX_MEMBERS = 100_000
+"""Members an archive may hold (a LeRobot dataset has a few dozen files): a tiny archive of
+millions of empty members is refused while its index is read, not after."""
+
+
+def extract(archive: Path, dest: Path, limit: int, max_members: int = MAX_MEMBERS) -> Path:
     """Extract a tar (any compression) or zip archive into ``dest``; returns the dataset root
-    inside it (the directory holding ``meta/info.json``: ``dest`` or its one subdirectory)."""
+    inside it (the directory holding ``meta/info.json``: ``dest`` or its one subdirectory).
+    Every member is checked, and counted, before anything is written."""
     dest.mkdir(parents=True)
     if zipfile.is_zipfile(archive):
         with zipfile.ZipFile(archive) as z:
             infos = z.infolist()
+            if len(infos) > max_members:
+                raise BadArchive(f"archive holds {len(infos)} members (limit {max_members})")
             for i in infos:
                 _check_name(i.filename)
                 if (i.external_attr >> 16) & 0o170000 == 0o120000:
@@ -55,14 +63,18 @@ def extract(archive: Path, dest: Path, limit: int) -> Path:
             z.extractall(dest)
     elif tarfile.is_tarfile(archive):
         with tarfile.open(archive) as t:
-            members = t.getmembers()
-            for m in members:
+            members, size = [], 0
+            for m in t:  # one header at a time: stop at the first limit passed
                 _check_name(m.name)
                 if not (m.isfile() or m.isdir()):
                     raise BadArchive(f"archive member {m.name!r} is a link or special file")
-            if sum(m.size for m in members) > limit:
-                raise BadArchive(f"archive unpacks to more than {limit} bytes")
-            t.extractall(dest, filter="data")
+                members.append(m)
+                size += m.size
+                if len(members) > max_members:
+                    raise BadArchive(f"archive holds more than {max_members} members")
+                if size > limit:
+                    raise BadArchive(f"archive unpacks to more than {limit} bytes")
+            t.extractall(dest, members=members, filter="data")
     else:
         raise BadArchive("the upload is neither a tar nor a zip archive")
     if (dest / "meta" / "info.json").exists():

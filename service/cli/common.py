@@ -10,6 +10,10 @@ import typer
 from rich.console import Console
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+if os.environ.get("HILSERVE_DIE_WITH_PARENT"):  # a job's process: it ends with its runner
+    from robot_io.liveness import die_with_parent
+
+    die_with_parent()
 
 app = typer.Typer(
     help="hilserve: human-in-the-loop sample-efficient RL as a service.", no_args_is_help=True

@@ -14,6 +14,9 @@ import typer
 from service.cli.client import check, client, jobs_watch
 from service.cli.common import app, console, fail
 
+SHUTDOWN_GRACE_S = 3
+"""How long a stopping service waits for open HTTP streams before it closes them."""
+
 
 @app.command()
 def serve(
@@ -36,7 +39,12 @@ def serve(
     console.print(
         f"hilserve service on http://{settings.host}:{settings.port}  data: {settings.data_dir}"
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+    # open streams (a job's event stream, a teleop socket) get a few seconds, not forever:
+    # SIGTERM stops the service as promptly as Ctrl-C (docker stop, systemd)
+    uvicorn.run(
+        create_app(settings), host=settings.host, port=settings.port, log_level="warning",
+        timeout_graceful_shutdown=SHUTDOWN_GRACE_S,
+    )  # fmt: skip
 
 
 @app.command()

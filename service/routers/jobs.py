@@ -13,6 +13,7 @@ from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
+from pydantic import BaseModel, Field
 
 from learners.config import JobConfig
 from service.schemas import DatasetOut, ExportIn, JobOut, JobPage, job_out
@@ -120,6 +121,20 @@ def delete(job_id: str, request: Request) -> Response:
     shutil.rmtree(job.run_dir, ignore_errors=True)
     request.app.state.store.delete_job(job_id)
     return Response(status_code=204)
+
+
+class TeleopAccess(BaseModel):
+    token: str = Field(description="The job's teleop token: ?token= of its page and socket.")
+    url: str = Field(description="The job's teleop page, with the token (path on this service).")
+
+
+@router.get("/{job_id}/teleop/token", response_model=TeleopAccess)
+def teleop_access(job_id: str, request: Request, robot: int = Query(0, ge=0)) -> TeleopAccess:
+    """The job's teleop token (a secret per job, apart from the admin token) and its page."""
+    from service.routers.teleop import teleop_token
+
+    token = teleop_token(_job(request, job_id).run_dir)
+    return TeleopAccess(token=token, url=f"/v1/jobs/{job_id}/teleop?robot={robot}&token={token}")
 
 
 @router.get("/{job_id}/metrics")

@@ -9,8 +9,11 @@ JSON command from the page becomes a :class:`TeleopCommand` on ``teleop/<i>`` fr
 counted, never published. When the socket closes, a release (``intervene: false``) is sent
 at once; the actor's hold timeout would hand control back anyway.
 
-With an API token set, browsers pass it as ``?token=`` (a page load or a WebSocket cannot
-set an ``Authorization`` header).
+With an API token set, the page and its socket need the job's own teleop token as
+``?token=`` (a page load or a WebSocket cannot set an ``Authorization`` header): a secret
+per job, apart from the admin token, which never goes into a URL. ``GET
+/v1/jobs/{id}/teleop/token`` (admin) returns it with the page's address; the bearer header
+with the admin token is accepted too.
 """
 
 from __future__ import annotations
@@ -47,13 +50,28 @@ class PageCommand(BaseModel):
     """The page's clock when sent; echoed back so the page can show its round trip."""
 
 
-def _token_ok(conn, token: str | None) -> bool:
-    want = conn.app.state.settings.api_token
-    if want is None:
+def teleop_token(run_dir: str | Path) -> str:
+    """The job's teleop token (made on first use, kept in its run directory, 0600)."""
+    f = Path(run_dir) / "credentials" / "teleop.token"
+    if not f.exists():
+        f.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        tmp = f.with_name(f".{f.name}.tmp")
+        tmp.write_text(secrets.token_urlsafe(24))
+        tmp.chmod(0o600)
+        tmp.replace(f)
+    return f.read_text().strip()
+
+
+def _token_ok(conn, job, token: str | None) -> bool:
+    """No API token: open (loopback and the HTTP guards). Otherwise the admin token in the
+    bearer header, or the job's teleop token as ``?token=``."""
+    admin = conn.app.state.settings.api_token
+    if admin is None:
         return True
     header = conn.headers.get("authorization", "")
-    given = header[7:] if header.lower().startswith("bearer ") else token
-    return given is not None and secrets.compare_digest(given, want.get_secret_value())
+    if header.lower().startswith("bearer "):
+        return secrets.compare_digest(header[7:], admin.get_secret_value())
+    return token is not None and secrets.compare_digest(token, teleop_token(job.run_dir))
 
 
 @router.get("/{job_id}/teleop", response_class=HTMLResponse)
@@ -61,10 +79,11 @@ def teleop_page(
     job_id: str, request: Request, robot: int = Query(0, ge=0), token: str | None = None
 ) -> HTMLResponse:
     """The teleop page of a job: live state, camera, keyboard and gamepad control."""
-    if not _token_ok(request, token):
-        raise HTTPException(401, "missing or wrong token (pass ?token=...)")
-    if request.app.state.store.get_job(job_id) is None:
+    job = request.app.state.store.get_job(job_id)
+    if job is None:
         raise HTTPException(404, f"job {job_id!r} not found")
+    if not _token_ok(request, job, token):
+        raise HTTPException(401, "missing or wrong teleop token (pass the job's ?token=...)")
     return HTMLResponse(PAGE.read_text())
 
 
@@ -72,13 +91,13 @@ def teleop_page(
 async def teleop_ws(
     websocket: WebSocket, job_id: str, robot: int = 0, token: str | None = None
 ) -> None:
-    if not _token_ok(websocket, token):
-        await websocket.close(code=1008, reason="missing or wrong token")
-        return
     app = websocket.app
     job = app.state.store.get_job(job_id)
     if job is None:
         await websocket.close(code=1008, reason=f"job {job_id!r} not found")
+        return
+    if not _token_ok(websocket, job, token):
+        await websocket.close(code=1008, reason="missing or wrong teleop token")
         return
     session = app.state.supervisor.router
     await websocket.accept()
