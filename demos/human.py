@@ -241,12 +241,12 @@ class SimulatedHuman:
         self.metrics_pub.undeclare()
 
 
-def main(job: str, connect: str, task: str, cfg: HumanConfig, robot: int = 0) -> None:
+def main(job: str, connect: str, task: str, cfg: HumanConfig, robot: int = 0, creds=None) -> None:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     stop = install_stop_handlers()
-    session = open_session(connect)
+    session = open_session(connect, creds=creds)
     human = SimulatedHuman(session, Keys(job), task, cfg, robot=robot)
     try:
         human.run(stop)

@@ -433,7 +433,9 @@ class Actor:
         self.metrics_pub.undeclare()
 
 
-def main(job_id: str, connect: str, job: JobConfig, index: int = 0, peer: bool = False) -> dict:
+def main(
+    job_id: str, connect: str, job: JobConfig, index: int = 0, peer: bool = False, creds=None
+) -> dict:
     from robot_io.latency import CpuLatencyRequest
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
@@ -442,7 +444,7 @@ def main(job_id: str, connect: str, job: JobConfig, index: int = 0, peer: bool =
     stop = install_stop_handlers()
     latency = CpuLatencyRequest(job.cpu_latency_us)
     print(f"actor/{index}: {latency.describe()}", file=sys.stderr, flush=True)
-    session = open_session(connect, peer=peer)
+    session = open_session(connect, peer=peer, creds=creds)
     actor = Actor(session, Keys(job_id), job, index=index, realtime=job.pacing == "realtime")
     actor.counters["cpu_latency_request"] = int(latency.active)
     state = "stopped"

@@ -281,13 +281,13 @@ class Learner:
         self.metrics_pub.undeclare()
 
 
-def main(job: str, connect: str, cfg: JobConfig, out_dir: str) -> None:
+def main(job: str, connect: str, cfg: JobConfig, out_dir: str, creds=None) -> None:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     torch.set_num_threads(1)
     stop = install_stop_handlers()
-    session = open_session(connect)
+    session = open_session(connect, creds=creds)
     learner = Learner(session, Keys(job), cfg, out_dir)
     try:
         learner.run(stop)

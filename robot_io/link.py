@@ -18,6 +18,8 @@ import queue
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TypeVar
 
 import zenoh
@@ -86,11 +88,43 @@ class Keys:
         return f"{self.root}/**"
 
 
+@dataclass(frozen=True)
+class Credentials:
+    """What one process presents to the job's router (and peers): its user and password;
+    for a peer, also the job's dictionary and rules to check the peers that reach it."""
+
+    user: str
+    password: str
+    dictionary_file: str | None = None
+    acl: dict | None = None
+
+    @classmethod
+    def load(cls, path: str | Path) -> Credentials:
+        d = json.loads(Path(path).read_text())
+        return cls(d["user"], d["password"], d.get("dictionary_file"), d.get("acl"))
+
+    def client(self) -> Credentials:
+        """The user and password alone (what a remote client needs)."""
+        return Credentials(self.user, self.password)
+
+    def to_dict(self) -> dict:
+        d = {"user": self.user, "password": self.password}
+        if self.dictionary_file is not None:
+            d |= {"dictionary_file": self.dictionary_file, "acl": self.acl}
+        return d
+
+
 def zenoh_config(
-    mode: str = "client", connect: list[str] | None = None, listen: list[str] | None = None
+    mode: str = "client",
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    creds: Credentials | None = None,
 ) -> zenoh.Config:
     """A zenoh config with multicast scouting off (jobs on one host must not find each
     other by accident): ``client`` sessions connect to ``connect``; a ``router`` listens.
+    With ``creds``, the session authenticates with them (``transport.auth.usrpwd``), and a
+    router or peer that holds the job's dictionary and rules checks whoever connects to it
+    and enforces the rules (``access_control``; :mod:`robot_io.auth`).
 
     A ``peer`` stamps what it puts with its zenoh (HLC) timestamp, as the router stamps a
     client's messages: the recorder logs that time. Peers are local to the router's
@@ -104,6 +138,13 @@ def zenoh_config(
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if creds is not None:
+        usrpwd = {"user": creds.user, "password": creds.password}
+        if creds.dictionary_file and mode != "client":
+            usrpwd["dictionary_file"] = creds.dictionary_file
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if creds.acl is not None and mode != "client":
+            conf.insert_json5("access_control", json.dumps(creds.acl))
     return conf
 
 
@@ -116,7 +157,9 @@ def is_loopback(endpoint: str) -> bool:
     return host in ("127.0.0.1", "localhost", "::1")
 
 
-def open_session(connect: str | list[str], peer: bool = False) -> zenoh.Session:
+def open_session(
+    connect: str | list[str], peer: bool = False, creds: Credentials | None = None
+) -> zenoh.Session:
     """A client session connected to the router at ``connect`` (``tcp/HOST:PORT``).
 
     ``peer``: a peer session instead, connected to the router and listening on loopback, so
@@ -127,13 +170,18 @@ def open_session(connect: str | list[str], peer: bool = False) -> zenoh.Session:
     if peer:
         if not all(is_loopback(e) for e in endpoints):
             raise ValueError(f"peer sessions are for a router on this machine, not {endpoints}")
-        return zenoh.open(zenoh_config("peer", connect=endpoints, listen=[PEER_LISTEN]))
-    return zenoh.open(zenoh_config("client", connect=endpoints))
+        conf = zenoh_config("peer", connect=endpoints, listen=[PEER_LISTEN], creds=creds)
+        return zenoh.open(conf)
+    return zenoh.open(zenoh_config("client", connect=endpoints, creds=creds))
 
 
-def open_router(listen: str = f"tcp/127.0.0.1:{DEFAULT_PORT}") -> zenoh.Session:
-    """A session in router mode: the job's router when no zenohd runs (the embedded default)."""
-    return zenoh.open(zenoh_config("router", listen=[listen]))
+def open_router(
+    listen: str = f"tcp/127.0.0.1:{DEFAULT_PORT}", creds: Credentials | None = None
+) -> zenoh.Session:
+    """A session in router mode: the job's router when no zenohd runs (the embedded
+    default); with ``creds`` (the job's router credentials, its dictionary and rules) it
+    admits only the job's users, each to its own keys."""
+    return zenoh.open(zenoh_config("router", listen=[listen], creds=creds))
 
 
 def free_port() -> int:

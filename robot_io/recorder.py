@@ -308,13 +308,14 @@ def main(
     out_dir: str,
     metadata: dict | None = None,
     peer: bool = False,
+    creds=None,
     **kw,
 ) -> None:
     from robot_io.link import open_session
     from robot_io.robot import install_stop_handlers
 
     stop = install_stop_handlers()
-    session = open_session(connect, peer=peer)
+    session = open_session(connect, peer=peer, creds=creds)
     rec = Recorder(session, Keys(job), out_dir, metadata, **kw)
     try:
         rec.run(stop)

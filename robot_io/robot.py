@@ -330,6 +330,8 @@ def main(
     peer: bool = False,
     cpu_latency_us: int | None = 0,
     control_cpu: int | None = None,
+    creds=None,
+    safety=None,
 ) -> None:
     """``control_cpu``: the loop thread runs alone on this CPU once everything else (zenoh's
     threads, the inbox's waker) has started on the process's other CPUs
@@ -345,8 +347,10 @@ def main(
     env = make_env(task, reward=reward, terminate_on_success=True, offscreen=camera_hz > 0)
     latency = CpuLatencyRequest(cpu_latency_us)
     print(f"robot/{index}: {latency.describe()}", file=sys.stderr, flush=True)
-    session = open_session(connect, peer=peer)
-    server = RobotServer(session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz)
+    session = open_session(connect, peer=peer, creds=creds)
+    server = RobotServer(
+        session, Keys(job), env, index=index, pacing=pacing, camera_hz=camera_hz, safety=safety
+    )
     server.counters["cpu_latency_request"] = int(latency.active)
     if control_cpu is not None:
         from robot_io.cpus import pin_thread

@@ -212,8 +212,8 @@ class TeleopClient:
         self.pub.undeclare()
 
 
-def main(job: str, connect: str, robot: int = 0, gamepad: str = "auto") -> None:
-    session = open_session(connect)
+def main(job: str, connect: str, robot: int = 0, gamepad: str = "auto", creds=None) -> None:
+    session = open_session(connect, creds=creds)
     backend = None
     try:
         path = (

@@ -31,6 +31,7 @@ from learners.config import JobConfig
 from learners.evaluation import EvalRow, steps_to_threshold
 from learners.metrics import MetricsLog
 from robot_io import cpus
+from robot_io.auth import JobAuth, user_of
 from robot_io.cpus import Placement
 from robot_io.link import Inbox, Keys, free_port, is_loopback, open_router
 from robot_io.liveness import DIE_WITH_PARENT, LivenessMonitor
@@ -102,6 +103,12 @@ COMMAND = [sys.executable, "-m", "service.cli"]
 """How the runner starts a role's process (``hilserve <role> ...`` in a fresh interpreter)."""
 
 
+def user_for(name: str) -> str:
+    """The link user of a process (``robot/0`` -> ``robot-0``, ``learner/0`` -> ``learner``)."""
+    role, _, i = name.partition("/")
+    return user_of(role, int(i))
+
+
 def role_commands(
     job: str,
     spec_path: Path,
@@ -110,10 +117,12 @@ def role_commands(
     run_dir: Path,
     place: Placement | None = None,
     base: list[str] = COMMAND,
+    credentials: Path | None = None,
 ) -> dict:
     """The argv of every process of a job, by name (``robot/0``, ``actor/0``...); with
-    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``. ``base`` is the
-    command each argv starts with."""
+    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``; with
+    ``credentials`` (a :class:`~robot_io.auth.JobAuth` directory), each process's
+    ``--credentials``. ``base`` is the command each argv starts with."""
     common = ["--job", job, "--connect", connect]
     cmds = {
         "recorder/0": [
@@ -151,6 +160,9 @@ def role_commands(
             argv += ["--cpus", cpus.format_cpus(place.shared)]
             if name.startswith("robot/"):
                 argv += ["--control-cpu", str(place.control[int(name.split("/")[1])])]
+    if credentials is not None:
+        for name, argv in cmds.items():
+            argv += ["--credentials", str(Path(credentials) / f"{user_for(name)}.json")]
     return cmds
 
 
@@ -176,14 +188,15 @@ class JobRunner:
         progress: bool = True,
         hang_after_s: float = 5.0,
         start_timeout_s: float = 120.0,
-        router=None,
-        endpoint: str | None = None,
+        host: str = "127.0.0.1",
         max_restarts: int = 0,
         on_update=None,
         allow_placement: bool = True,
     ):
-        """``router``/``endpoint``: use a router session that already exists (the
-        service's) instead of opening one. ``max_restarts``: respawn a process that exits
+        """The runner opens the job's own router on ``host``:``port`` (a free port by
+        default; ``0.0.0.0`` lets robots on other machines in), which admits only the job's
+        users, each to its own keys (:mod:`robot_io.auth`; the credentials are made in
+        ``RUN_DIR/credentials``). ``max_restarts``: respawn a process that exits
         or stops heartbeating, this many times in all (the learner resumes from its
         checkpoint, an actor continues its numbering). ``on_update(kind, **info)`` is called
         from the runner's thread on state changes and progress. ``allow_placement`` False:
@@ -196,7 +209,6 @@ class JobRunner:
             )
         self.job, self.spec = job, spec
         self.allow_placement = allow_placement
-        self._router_given = router
         self.max_restarts = max_restarts
         self.restarts = 0
         self.on_update = on_update or (lambda kind, **info: None)
@@ -204,8 +216,13 @@ class JobRunner:
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "logs").mkdir(exist_ok=True)
-        self.port = port or (None if endpoint else free_port())
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{self.port}"
+        self.port = port or free_port()
+        self.listen = f"tcp/{host}:{self.port}"
+        local = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        self.endpoint = f"tcp/{local}:{self.port}"
+        """Where this machine's processes connect."""
+        self.auth = JobAuth(self.dir / "credentials", job, spec.num_actors)
+        self.router = None
         self.progress = progress
         self.hang_after_s = hang_after_s
         self.start_timeout_s = start_timeout_s
@@ -273,8 +290,8 @@ class JobRunner:
 
     def run(self) -> RunResult:
         self.place = placement(self.spec, self.endpoint) if self.allow_placement else None
-        # the router's threads, when this process opens it, stay off the robots' cores too
-        own = self.place.shared if self.place and self._router_given is None else None
+        # the router's threads stay off the robots' cores too
+        own = self.place.shared if self.place else None
         with cpus.restricted(None if own is None else set(own)):
             return self._run()
 
@@ -297,7 +314,7 @@ class JobRunner:
             self.event("cpu_placement", control=[], shared=[], reason=f"not placed: {why}")
 
     def _run(self) -> RunResult:
-        self.router = self._router_given or open_router(self.endpoint)
+        self.router = open_router(self.listen, creds=self.auth.router())
         self.log = MetricsLog(self.dir / "metrics.jsonl")
         self.monitor = LivenessMonitor(self.router, self.keys, hang_after_s=self.hang_after_s)
         # one inbox per role's key: a row's role is the key it came on (the link's access
@@ -317,8 +334,9 @@ class JobRunner:
         try:
             self._note_placement()
             cmds = role_commands(
-                self.job, spec_path, self.spec, self.endpoint, self.dir, self.place, self.command
-            )
+                self.job, spec_path, self.spec, self.endpoint, self.dir, self.place, self.command,
+                credentials=self.auth.dir,
+            )  # fmt: skip
             self.cmds = cmds
             for name, argv in cmds.items():
                 self._spawn(name, argv)
@@ -348,8 +366,7 @@ class JobRunner:
                 inbox.close()
             self.monitor.close()
             self.log.close()
-            if self._router_given is None:
-                self.router.close()
+            self.router.close()
             (self.dir / "pids.json").unlink(missing_ok=True)
         return RunResult(reason is None, reason, summary)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -20,10 +20,11 @@ class Settings(BaseSettings):
     database_url: str | None = None
     """SQLAlchemy URL; default: SQLite (WAL) at ``data_dir/hilserve.db``. A
     ``postgresql+psycopg://`` URL works unchanged."""
-    router_listen: str = "tcp/127.0.0.1:7447"
-    """The zenoh router the service opens (embedded: no zenohd needed)."""
-    router_connect: str | None = None
-    """Connect job processes to this remote router instead of the embedded one."""
+    router_host: str = "127.0.0.1"
+    """Where each running job's own zenoh router listens (embedded: no zenohd needed);
+    0.0.0.0 lets robots on other machines join (with the job's credentials)."""
+    router_ports: str = "7447-7462"
+    """The ports the jobs' routers take, one per running job (``first-last``)."""
     api_token: SecretStr | None = None
     """When set, every request needs ``Authorization: Bearer <token>``."""
     max_concurrent_jobs: int = Field(1, ge=1)
@@ -43,6 +44,21 @@ class Settings(BaseSettings):
     ``scheme://host:port``). Default: http(s) on any trusted host."""
     max_restarts: int = Field(3, ge=0)
     """Restarts of a crashed robot or actor (learner: from its checkpoint) per job."""
+
+    @model_validator(mode="after")
+    def _no_open_api_beyond_loopback(self) -> Settings:
+        from service.guards import LOOPBACK
+
+        if self.host not in LOOPBACK and self.api_token is None:
+            raise ValueError(
+                f"host {self.host!r} serves the API beyond this machine: set "
+                "HILSERVE_API_TOKEN (every request then needs it), or bind 127.0.0.1"
+            )
+        return self
+
+    def ports(self) -> range:
+        first, _, last = self.router_ports.partition("-")
+        return range(int(first), int(last or first) + 1)
 
     def hosts(self) -> set[str]:
         """The host names of :attr:`trusted_hosts` (or the loopback default)."""

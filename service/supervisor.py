@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 from learners.config import JobConfig
-from robot_io.link import open_router
 from service.runner import JobRunner, stop_leftovers
 from service.settings import Settings
 from service.store import JobState, Store
@@ -25,8 +24,6 @@ from service.store import JobState, Store
 class Supervisor:
     def __init__(self, settings: Settings, store: Store):
         self.settings, self.store = settings, store
-        self.router = None
-        self.endpoint = settings.router_connect or settings.router_listen
         self.runners: dict[str, JobRunner] = {}
         self.threads: dict[str, threading.Thread] = {}
         self._placed: str | None = None
@@ -38,12 +35,6 @@ class Supervisor:
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
-        if self.settings.router_connect is None:
-            self.router = open_router(self.settings.router_listen)
-        else:
-            from robot_io.link import open_session
-
-            self.router = open_session(self.settings.router_connect)
         self.reconcile()
         self._thread = threading.Thread(target=self._loop, name="supervisor", daemon=True)
         self._thread.start()
@@ -59,8 +50,22 @@ class Supervisor:
             th.join(120)
         if self._thread is not None:
             self._thread.join(10)
-        if self.router is not None:
-            self.router.close()
+
+    def port_for(self) -> int | None:
+        """A port of ``router_ports`` that no running job's router holds and that is free."""
+        import socket
+
+        taken = {r.port for r in self.runners.values()}
+        for port in self.settings.ports():
+            if port in taken:
+                continue
+            with socket.socket() as s:
+                try:
+                    s.bind((self.settings.router_host, port))
+                except OSError:
+                    continue
+            return port
+        return None
 
     def reconcile(self) -> None:
         for job in self.store.jobs_in({JobState.starting, JobState.running}):
@@ -123,6 +128,9 @@ class Supervisor:
         spec = JobConfig.model_validate(job.spec).model_copy(
             update={"datasets": paths, "warm_start": logs}
         )
+        port = self.port_for()
+        if port is None:  # stays queued; tried again at the next pass
+            return
         self.store.update_job(job.id, state=JobState.starting, started_at=time.time())
 
         def on_update(kind: str, **info) -> None:
@@ -138,9 +146,8 @@ class Supervisor:
         if allow and spec.cpu_placement != "none":
             self._placed = job.id
         runner = JobRunner(
-            job.id, spec, job.run_dir, progress=False, router=self.router, endpoint=self.endpoint,
-            max_restarts=self.settings.max_restarts, on_update=on_update,
-            allow_placement=allow,
+            job.id, spec, job.run_dir, port=port, host=self.settings.router_host, progress=False,
+            max_restarts=self.settings.max_restarts, on_update=on_update, allow_placement=allow,
         )  # fmt: skip
         self.runners[job.id] = runner
 

@@ -142,6 +142,29 @@ def jobs_watch(job_id: str, url: Annotated[str | None, typer.Option(help=URL_HEL
         raise typer.Exit(1)
 
 
+@jobs_app.command("credentials")
+def jobs_credentials(
+    job_id: str,
+    user: Annotated[str, typer.Option(help="robot-<i>, actor-<i>, human-<i>, learner, ...")],
+    out: Annotated[
+        Path | None, typer.Option(help="Write them here (0600) for --credentials.")
+    ] = None,
+    url: Annotated[str | None, typer.Option(help=URL_HELP)] = None,
+) -> None:
+    """A job's link credentials for one process on another machine (`--credentials FILE`)."""
+    with client(url) as c:
+        got = check(c.get(f"/v1/jobs/{job_id}/credentials", params={"user": user}))
+    doc = json.dumps({"user": got["user"], "password": got["password"]})
+    if out is not None:
+        fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(doc)
+        where = f"tcp/{got['host']}:{got['port']}" if got["port"] else "(the job is not running)"
+        console.print(f"wrote {out}; the job's router: {where}")
+    else:
+        print(doc)
+
+
 def _parse_mapping(items: list[str] | None) -> dict | None:
     """``--map observation.state=observation.proprio,observation.object`` -> a mapping."""
     if not items:

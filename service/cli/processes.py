@@ -18,6 +18,22 @@ PEER_HELP = (
     "one hop instead of two."
 )
 SPEC_HELP = "The job's job.json (written by `hilserve run` or the service)."
+CREDS_HELP = (
+    "This process's link credentials (JSON: user, password): RUN_DIR/credentials/<user>.json, "
+    "or what `hilserve jobs credentials JOB --user robot-1` prints for another machine."
+)
+
+
+def _creds(path: Path | None):
+    """The credentials in ``path`` (None: connect without, as to a router that asks none)."""
+    if path is None:
+        return None
+    from robot_io.link import Credentials
+
+    try:
+        return Credentials.load(path)
+    except (OSError, ValueError, KeyError) as e:
+        fail(f"--credentials {path}: {e}")
 
 
 @app.command()
@@ -41,6 +57,11 @@ def robot(
         ),
     ] = 0,
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
+    max_action: Annotated[
+        float,
+        typer.Option(min=0.01, max=1.0, help="The robot's own per-step limit on every action."),
+    ] = 1.0,
     control_cpu: Annotated[
         int | None,
         typer.Option(
@@ -50,6 +71,7 @@ def robot(
 ) -> None:
     """Serve a simulated robot on the link (observations, commands, reset queries)."""
     from robot_io.robot import main
+    from robot_io.safety import SafetyConfig
     from robot_io.tasks import TASKS
 
     if task not in TASKS:
@@ -64,7 +86,8 @@ def robot(
     main(
         task, job, connect, index=index, pacing=pacing, reward=reward, camera_hz=camera_hz,
         peer=peer, cpu_latency_us=None if cpu_latency_us < 0 else cpu_latency_us,
-        control_cpu=control_cpu,
+        control_cpu=control_cpu, creds=_creds(credentials),
+        safety=SafetyConfig(max_action=max_action),
     )  # fmt: skip
 
 
@@ -76,12 +99,13 @@ def actor(
     index: Annotated[int, typer.Option(min=0, help="Actor (and robot) index.")] = 0,
     peer: Annotated[bool, typer.Option(help=PEER_HELP)] = False,
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
 ) -> None:
     """Drive robot <index> with the newest policy; ship transitions to the learner."""
     from learners.actor import main
 
     place(cpus)
-    out = main(job, connect, job_config(spec), index=index, peer=peer)
+    out = main(job, connect, job_config(spec), index=index, peer=peer, creds=_creds(credentials))
     console.print_json(json.dumps(out, default=str))
 
 
@@ -93,6 +117,7 @@ def human(
     task: Annotated[str | None, typer.Option(help="Task, when no --spec is given (lift).")] = None,
     robot: Annotated[int, typer.Option(min=0, help="Robot index to supervise.")] = 0,
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
 ) -> None:
     """A simulated human: takes over robot <robot> with the scripted expert when the policy
     makes no progress or nears the workspace limits (the teleop protocol)."""
@@ -100,7 +125,7 @@ def human(
 
     place(cpus)
     cfg = job_config(spec, task=task)
-    main(job, connect, cfg.task, cfg.human, robot=robot)
+    main(job, connect, cfg.task, cfg.human, robot=robot, creds=_creds(credentials))
 
 
 @app.command()
@@ -110,12 +135,13 @@ def learner(
     out: Annotated[Path, typer.Option(help="Run directory (checkpoints/, policy/).")],
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
 ) -> None:
     """Train SAC from transitions on the link; publish weights; checkpoint (resumes)."""
     from learners.learner import main
 
     place(cpus)
-    main(job, connect, job_config(spec), str(out))
+    main(job, connect, job_config(spec), str(out), creds=_creds(credentials))
 
 
 @app.command()
@@ -137,6 +163,7 @@ def record(
         ),
     ] = False,
     cpus: Annotated[str | None, typer.Option(help=CPUS_HELP)] = None,
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
 ) -> None:
     """Record every message of a job to chunked, zstd-compressed MCAP."""
     from robot_io.recorder import main
@@ -150,6 +177,7 @@ def record(
     main(
         job, connect, str(out), meta, rotate_bytes=int(rotate_mb * 1024 * 1024),
         rotate_s=rotate_s or None, flush_every_s=flush_every_s or 2.0, peer=peer,
+        creds=_creds(credentials),
     )  # fmt: skip
 
 
@@ -159,8 +187,9 @@ def teleop(
     connect: Annotated[str, typer.Option(help=CONNECT_HELP)] = "tcp/127.0.0.1:7447",
     robot: Annotated[int, typer.Option(min=0, help="Robot index.")] = 0,
     gamepad: Annotated[str, typer.Option(help="auto, off, or a /dev/input/js* path.")] = "auto",
+    credentials: Annotated[Path | None, typer.Option(help=CREDS_HELP)] = None,
 ) -> None:
     """Take over a robot from a terminal (keyboard; a gamepad when present)."""
     from robot_io.teleop_client import main
 
-    main(job, connect, robot=robot, gamepad=gamepad)
+    main(job, connect, robot=robot, gamepad=gamepad, creds=_creds(credentials))

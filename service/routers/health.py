@@ -19,9 +19,9 @@ def health(request: Request) -> dict:
         store_ok = repr(e)
     sup = st.supervisor
     return {
-        "ok": store_ok is True and sup.router is not None,
+        "ok": store_ok is True,
         "store": {"ok": store_ok is True, "url": st.store.url.split("@")[-1], "error": None if store_ok is True else store_ok},
-        "router": {"ok": sup.router is not None, "endpoint": sup.endpoint},
+        "routers": {jid: r.listen for jid, r in sup.runners.items()},
         "jobs": {"running": len(sup.threads), "queued": len(st.store.jobs_in({JobState.queued})),
                  "max_concurrent": st.settings.max_concurrent_jobs},
     }  # fmt: skip

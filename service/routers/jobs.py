@@ -137,6 +137,34 @@ def teleop_access(job_id: str, request: Request, robot: int = Query(0, ge=0)) ->
     return TeleopAccess(token=token, url=f"/v1/jobs/{job_id}/teleop?robot={robot}&token={token}")
 
 
+class LinkAccess(BaseModel):
+    user: str = Field(description="The link user, e.g. robot-1 (one per process of the job).")
+    password: str
+    port: int | None = Field(description="The job's router port while it runs (None: not running).")
+    host: str = Field(description="Where the job's router listens (the service's router_host).")
+
+
+@router.get("/{job_id}/credentials", response_model=LinkAccess)
+def credentials(
+    job_id: str, request: Request, user: str = Query(pattern=r"^[a-z]+(-\d+)?$")
+) -> LinkAccess:
+    """The job's link credentials for ``user`` (``robot-<i>``, ``actor-<i>``, ``human-<i>``,
+    ``learner``, ``recorder``, ``teleop``): what a process on another machine passes as
+    ``--credentials`` to join the job's router (``hilserve jobs credentials``)."""
+    from robot_io.auth import JobAuth, users
+
+    job = _job(request, job_id)
+    n = int(job.spec.get("num_actors", 1))
+    if user not in users(n):
+        raise HTTPException(404, f"job {job_id} has no user {user!r}; it has {users(n)}")
+    auth = JobAuth(Path(job.run_dir) / "credentials", job_id, n)
+    runner = request.app.state.supervisor.runners.get(job_id)
+    settings = request.app.state.settings
+    return LinkAccess(user=user, password=auth.passwords[user],
+                      port=runner.port if runner is not None else None,
+                      host=settings.router_host)  # fmt: skip
+
+
 @router.get("/{job_id}/metrics")
 def metrics(
     job_id: str, request: Request, since: float | None = None, kind: str | None = None

@@ -99,7 +99,11 @@ async def teleop_ws(
     if not _token_ok(websocket, job, token):
         await websocket.close(code=1008, reason="missing or wrong teleop token")
         return
-    session = app.state.supervisor.router
+    runner = app.state.supervisor.runners.get(job_id)
+    session = runner.router if runner is not None else None
+    if session is None:
+        await websocket.close(code=1008, reason=f"job {job_id!r} is not running")
+        return
     await websocket.accept()
     spec = get_task(job.spec["task"])
     bridge = _Bridge(session, Keys(job_id), robot, asyncio.get_running_loop(), spec)
