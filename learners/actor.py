@@ -107,8 +107,9 @@ class Actor:
         self.spec: TaskSpec = get_task(job.task)
         self.counters: Counter = Counter()
         self.robot = RobotClient(
-            session, keys, index if robot is None else robot, self.counters, realtime
-        )
+            session, keys, index if robot is None else robot, self.counters, realtime,
+            obs_dim=self.spec.obs_dim,
+        )  # fmt: skip
         self.safety = SafetyLayer(self.spec, self.cfg.safety, self.counters)
         self.teleop = TeleopArbiter(
             session, keys, self.robot.index, self.spec.action_dim, self.counters,

@@ -87,7 +87,7 @@ class JobConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
-    task: str = "lift"
+    task: str = Field("lift", json_schema_extra={"enum": sorted(TASKS)})
     """Registered task name (``hilserve tasks``, ``GET /v1/tasks``)."""
     learner: LearnerConfig = Field(default_factory=SACConfig)
     """The learning algorithm and its settings, chosen by ``algo``."""

@@ -26,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import zenoh
 
@@ -164,7 +165,38 @@ class Learner:
         msg = Metrics(seq=self._seq, role="learner", row=row, step=self.transitions, values=values)
         self.metrics_pub.put(encode(msg))
 
+    def _unbelievable(self, batch: TransitionBatch, tr) -> str | None:
+        """Why a batch cannot be an actor's of this job (None: it can): an actor index the
+        job has not, numbering past the actor's budget (an actor numbers its transitions
+        0 .. steps - 1), rows of another shape than the task's, or non-finite values."""
+        d, n = self.spec, len(tr)
+        if not 0 <= batch.actor < self.cfg.num_actors:
+            return "actor"
+        if batch.first < 0 or batch.first + batch.n > self.cfg.steps:
+            return "numbering"
+        if (
+            tr.obs.shape != (n, d.obs_dim)
+            or tr.next_obs.shape != tr.obs.shape
+            or (tr.action.shape != (n, d.action_dim))
+        ):
+            return "shape"
+        if not all(np.isfinite(c).all() for c in (tr.obs, tr.action, tr.reward, tr.next_obs)):
+            return "nonfinite"
+        return None
+
     def ingest(self, batch: TransitionBatch) -> None:
+        """Count the batch's place in its actor's numbering (gaps are lost transitions,
+        repeats duplicates) and add what is new to the core; a batch that cannot be the
+        actor's is dropped whole and counted, and leaves the numbering alone."""
+        try:
+            tr = batch.transitions()
+        except ValueError:  # ragged rows: not arrays of one shape
+            tr = None
+        why = "shape" if tr is None else self._unbelievable(batch, tr)
+        if why is not None:
+            self.counters["dropped"] += 1
+            self.counters[f"dropped.transition_batch.{why}"] += 1
+            return
         expected = self.next_index.get(batch.actor, 0)
         start = 0
         if batch.first > expected:
@@ -173,20 +205,8 @@ class Learner:
             start = min(expected - batch.first, batch.n)
             self.counters["duplicates"] += start
         self.next_index[batch.actor] = max(expected, batch.first + batch.n)
-        if batch.n - start <= 0:
-            return
-        tr = batch.transitions(start)
-        d = self.spec
-        n = len(tr)
-        if (
-            tr.obs.shape != (n, d.obs_dim)
-            or tr.next_obs.shape != tr.obs.shape
-            or (tr.action.shape != (n, d.action_dim))
-        ):
-            self.counters["dropped"] += 1
-            self.counters["dropped.bad_shape"] += 1
-            return
-        self.core.add(tr)
+        if batch.n - start > 0:
+            self.core.add(tr[start:])
 
     def refill(self) -> int:
         """Ingest every transition the job's log holds beyond what this learner has (each

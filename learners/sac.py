@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from learners import grads
@@ -36,7 +36,8 @@ class SACConfig(BaseModel):
     num_critics: int = Field(2, ge=1, le=20)
     """Critic ensemble size. 2 in SAC (clipped double Q); RLPD and REDQ use 10."""
     critic_subset: int | None = Field(None, ge=1, le=20)
-    """Members drawn at random for the target min (REDQ/RLPD: 2 of 10). None = min over all."""
+    """Members drawn at random for the target min (REDQ/RLPD: 2 of 10). None (or as many as
+    ``num_critics``): the min over all."""
     layer_norm: bool = True
     """LayerNorm in the critics. RLPD (Ball et al. 2023): the key to stable offline-data mixing."""
     actor_layer_norm: bool = False
@@ -110,14 +111,6 @@ class SACConfig(BaseModel):
     """``fp32`` or ``bf16`` (the hidden layers in bf16; weights and optimizer state stay fp32).
     Acting always runs in fp32: bf16 is 5-8x slower at batch 1 on a CPU. bf16 pays off only
     on CPUs with AMX (1.2x faster updates measured there); elsewhere it is far slower."""
-
-    @model_validator(mode="after")
-    def _subset_within_ensemble(self) -> SACConfig:
-        if self.critic_subset is not None and self.critic_subset > self.num_critics:
-            raise ValueError(
-                f"critic_subset ({self.critic_subset}) > num_critics ({self.num_critics})"
-            )
-        return self
 
     def resolved_target_entropy(self, action_dim: int) -> float:
         return -action_dim / 2 if self.target_entropy is None else self.target_entropy

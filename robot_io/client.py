@@ -46,9 +46,13 @@ class RobotClient:
         index: int,
         counters: Counter,
         realtime: bool = False,
+        obs_dim: int | None = None,
     ):
+        """``obs_dim``: observations of another length are dropped and counted (a robot of
+        another task, or a forged message, must not reach the policy)."""
         self.session, self.keys, self.index = session, keys, index
         self.counters = counters
+        self.obs_dim = obs_dim
         # lockstep: each step waits on its observation, so the wait blocks on a channel (one
         # wake-up per observation); realtime polls its teleop refresh every REFRESH_S
         inbox = Inbox if realtime else hot_inbox
@@ -72,7 +76,7 @@ class RobotClient:
                 obs, _ = decode_counted(Observation, reply.ok.payload.to_bytes(), self.counters)
                 if obs is None:
                     continue
-                if obs.episode == episode and obs.step == 0:
+                if obs.episode == episode and obs.step == 0 and self._fits(obs):
                     self.obs_in.drain()  # the published copy of this reply, and older ones
                     return obs
             self.counters["reset_retries"] += 1
@@ -107,6 +111,13 @@ class RobotClient:
                 yield reply
         finally:
             self._replies = None
+
+    def _fits(self, obs: Observation) -> bool:
+        if self.obs_dim is None or len(obs.obs) == self.obs_dim:
+            return True
+        self.counters["dropped"] += 1
+        self.counters["dropped.observation.shape"] += 1
+        return False
 
     def _send(self, episode, step, action, source, version) -> None:
         self._seq += 1
@@ -148,7 +159,7 @@ class RobotClient:
                     self._send(episode, step, newer[0], newer[1], version)
                     self.counters["refreshed_cmds"] += 1
                 continue
-            if obs.episode == episode and obs.step == step:
+            if obs.episode == episode and obs.step == step and self._fits(obs):
                 # published (robot clock) -> in this loop: the link's one-way cost
                 self.counters["obs_transit_us"] += int((time.time() - obs.stamp) * 1e6)
                 return obs

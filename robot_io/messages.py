@@ -21,7 +21,7 @@ import time
 from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robot_io.transitions import Transitions
 
@@ -118,6 +118,15 @@ class TransitionBatch(Message):
     policy_version: list[int]
     episode: list[int]
     step: list[int]
+
+    @model_validator(mode="after")
+    def _columns_of_one_length(self) -> TransitionBatch:
+        cols = ("obs", "action", "next_obs", "terminated", "truncated", "is_intervention",
+                "policy_version", "episode", "step")  # fmt: skip
+        n = len(self.reward)
+        if any(len(getattr(self, c)) != n for c in cols):
+            raise ValueError("every column of a transition batch has one row per transition")
+        return self
 
     @property
     def n(self) -> int:

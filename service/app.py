@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from service.errors import responses
 from service.guards import Guards
 from service.routers import datasets, health, jobs, teleop
 from service.settings import Settings
@@ -62,7 +63,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     origins = set(settings.trusted_origins) if settings.trusted_origins is not None else None
     app.add_middleware(Guards, limit_for=limit_for, hosts=settings.hosts(), origins=origins)
 
+    # the bearer scheme is declared (and required) only where a token is set: a tokenless
+    # service describes itself truly as open (to loopback and the guards' hosts)
+    guarded = settings.api_token is not None
     for r in (jobs.router, datasets.router, health.router):
-        app.include_router(r, dependencies=[Depends(_auth)])
-    app.include_router(teleop.router)  # page + WebSocket: bearer header or ?token=
+        app.include_router(
+            r, dependencies=[Depends(_auth)] if guarded else [],
+            responses=responses(401) if guarded else None,
+        )  # fmt: skip
+    app.include_router(teleop.router)  # page + WebSocket: bearer header or the job's ?token=
     return app

@@ -202,11 +202,6 @@ class JobRunner:
         from the runner's thread on state changes and progress. ``allow_placement`` False:
         place no threads, whatever the spec says (the service: another job holds the
         isolated cores)."""
-        if spec.learner.algo != "sac":
-            raise ValueError(
-                f"learner.algo {spec.learner.algo!r} trains offline: run it with "
-                "`hilserve train`; jobs over the link learn with sac"
-            )
         self.job, self.spec = job, spec
         self.allow_placement = allow_placement
         self.max_restarts = max_restarts
@@ -289,11 +284,43 @@ class JobRunner:
         write_atomic(self.dir / "pids.json", json.dumps({"job": self.job, "pids": pids}))
 
     def run(self) -> RunResult:
+        if self.spec.learner.algo != "sac":
+            return self._run_offline()
         self.place = placement(self.spec, self.endpoint) if self.allow_placement else None
         # the router's threads stay off the robots' cores too
         own = self.place.shared if self.place else None
         with cpus.restricted(None if own is None else set(own)):
             return self._run()
+
+    def _run_offline(self) -> RunResult:
+        """An offline learner (BC) has no robot and no link: one ``hilserve train``
+        process in the run directory, watched to its end (cancel stops it)."""
+        self.log = MetricsLog(self.dir / "metrics.jsonl")
+        cfg = self.dir / "job.json"
+        self.spec.save(cfg)
+        self._write_pids()
+        t0 = time.time()
+        # the trainer appends its own rows to metrics.jsonl, whole lines, as the runner does
+        self._spawn("trainer/0", [*self.command, "train", "--config", str(cfg), "--out",
+                                  str(self.dir)])  # fmt: skip
+        self.on_update("running")
+        p, reason = self.procs["trainer/0"], None
+        while p.poll() is None:
+            if self.cancel.wait(0.5):
+                self.stop_process("trainer/0")
+                reason = "cancelled"
+        if reason is None and p.returncode != 0:
+            reason = f"trainer/0 exited with code {p.returncode}"
+        summary = {"job": self.job, "ok": reason is None, "reason": reason,
+                   "wall_s": time.time() - t0, "restarts": 0, "events": self.events}  # fmt: skip
+        if (self.dir / "summary.json").exists() and reason is None:
+            summary |= json.loads((self.dir / "summary.json").read_text())
+            self.on_update("progress", env_steps=self.spec.steps)
+        summary.setdefault("lost_transitions", None)
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        (self.dir / "pids.json").unlink(missing_ok=True)
+        self.log.close()
+        return RunResult(reason is None, reason, summary)
 
     def _note_placement(self) -> None:
         if self.place is not None:

@@ -46,7 +46,7 @@ class JobPage(BaseModel):
 class DatasetIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     path: str = Field(description="LeRobot v3.0 dataset root on the server (copied in).")
-    task: str
+    task: str = Field(json_schema_extra={"enum": sorted(TASKS)})
     name: str | None = None
     mapping: dict[str, str | list[str]] | None = Field(
         None,

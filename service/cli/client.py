@@ -36,12 +36,12 @@ def check(resp):
             detail = resp.json().get("detail")
         except ValueError:
             detail = resp.text
-        if isinstance(detail, list):  # pydantic errors: name each field
+        if isinstance(detail, list):  # 422: pydantic's shape, each field named
             detail = "; ".join(
-                f"{'.'.join(str(p) for p in d['loc'][1:])}: {d['msg']}" for d in detail
+                f"{'.'.join(str(p) for p in d['loc'][1:])}: {d['msg']}"
+                + "".join(f"\n  - {p}" for p in (d.get("ctx") or {}).get("problems", []))
+                for d in detail
             )
-        elif isinstance(detail, dict) and "problems" in detail:  # a refused dataset
-            detail = detail["error"] + "".join(f"\n  - {p}" for p in detail["problems"])
         fail(f"HTTP {resp.status_code}: {detail}")
     return resp.json() if resp.content else None
 

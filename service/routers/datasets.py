@@ -12,16 +12,15 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, HTTPException, Request, UploadFile
 
+from service.errors import COMMON, invalid, responses
 from service.schemas import DatasetIn, DatasetOut, dataset_out
 from service.store import ACTIVE, Dataset
 
-router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=responses(*COMMON))
 
 
-def _refuse(task: str, problems: list[str]) -> HTTPException:
-    return HTTPException(
-        422, {"error": f"the dataset does not fit task {task!r}", "problems": problems}
-    )
+def _refuse(task: str, problems: list[str], loc: str = "path") -> HTTPException:
+    return invalid(["body", loc], f"the dataset does not fit task {task!r}", problems=problems)
 
 
 def _import(request: Request, src: Path, task: str, name: str, mapping, move=False) -> DatasetOut:
@@ -29,7 +28,7 @@ def _import(request: Request, src: Path, task: str, name: str, mapping, move=Fal
     from robot_io.tasks import TASKS
 
     if task not in TASKS:
-        raise HTTPException(422, f"task: unknown task {task!r}; registered: {sorted(TASKS)}")
+        raise invalid(["body", "task"], f"unknown task {task!r}; registered: {sorted(TASKS)}")
     settings = request.app.state.settings
     ds_id = "ds-" + uuid.uuid4().hex[:8]
     dest = settings.datasets_dir / ds_id
@@ -49,7 +48,7 @@ def register(body: DatasetIn, request: Request) -> DatasetOut:
     directory (a mapping rewrites it with the task's own features)."""
     path = Path(body.path).expanduser().resolve()
     if not path.is_dir():
-        raise HTTPException(422, f"path: {path} is not a directory on the server")
+        raise HTTPException(404, f"path: {path} is not a directory on the server")
     return _import(request, path, body.task, body.name or path.name, body.mapping)
 
 
@@ -69,7 +68,7 @@ def upload(
     try:
         mapping_d = json.loads(mapping) if mapping else None
     except ValueError as e:
-        raise HTTPException(422, f"mapping: not JSON ({e})") from None
+        raise invalid(["body", "mapping"], f"not JSON ({e})") from None
     work = settings.data_dir / "uploads" / uuid.uuid4().hex[:12]
     work.mkdir(parents=True)
     try:
@@ -81,7 +80,7 @@ def upload(
         try:
             root = extract(archive, work / "x", settings.max_upload_bytes)
         except (BadArchive, OSError, EOFError) as e:
-            raise HTTPException(422, f"file: {e}") from None
+            raise invalid(["body", "file"], str(e)) from None
         default = Path(file.filename or "upload").name.split(".")[0] or "upload"
         return _import(request, root, task, name or default, mapping_d, move=True)
     finally:

@@ -16,10 +16,11 @@ from fastapi.responses import FileResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 
 from learners.config import JobConfig
+from service.errors import COMMON, invalid, responses
 from service.schemas import DatasetOut, ExportIn, JobOut, JobPage, job_out
 from service.store import ACTIVE, FINISHED, JobState
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=responses(*COMMON))
 
 
 def _job(request: Request, job_id: str):
@@ -46,34 +47,30 @@ def _metrics(run_dir: str, since: float | None = None) -> list[dict]:
 
 @router.post("", status_code=201, response_model=JobOut)
 def submit(spec: JobConfig, request: Request) -> JobOut:
+    """Queue a job (its processes start when a slot is free). Its datasets and warm-start
+    jobs must exist (404) and be of its task (409)."""
     store = request.app.state.store
-    if spec.learner.algo != "sac":
-        raise HTTPException(
-            422,
-            f"learner.algo: {spec.learner.algo!r} trains offline (`hilserve train`); "
-            "jobs on the service learn with sac",
-        )
+    if spec.learner.algo == "bc" and not spec.datasets:
+        raise invalid(["body", "datasets"], "learner.algo bc needs datasets to learn from")
     for ds_id in spec.datasets:
         ds = store.get_dataset(ds_id)
         if ds is None:
-            raise HTTPException(
-                422, f"datasets: unknown dataset id {ds_id!r} (POST /v1/datasets first)"
-            )
+            raise HTTPException(404, f"datasets: no dataset {ds_id!r} (POST /v1/datasets first)")
         if ds.task != spec.task:
             raise HTTPException(
-                422,
+                409,
                 f"datasets: {ds_id!r} is a {ds.task!r} dataset, the job's task is {spec.task!r}",
             )
     for src in spec.warm_start:
         earlier = store.get_job(src)
         if earlier is None:
-            raise HTTPException(422, f"warm_start: unknown job id {src!r}")
+            raise HTTPException(404, f"warm_start: no job {src!r}")
         if earlier.spec["task"] != spec.task:
             raise HTTPException(
-                422, f"warm_start: job {src!r} ran {earlier.spec['task']!r}, not {spec.task!r}"
+                409, f"warm_start: job {src!r} ran {earlier.spec['task']!r}, not {spec.task!r}"
             )
         if not earlier.mcap_files():
-            raise HTTPException(422, f"warm_start: job {src!r} has no MCAP logs")
+            raise HTTPException(409, f"warm_start: job {src!r} has no MCAP logs")
     job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
     run_dir = request.app.state.settings.jobs_dir / job_id
     run_dir.mkdir(parents=True)
@@ -291,7 +288,7 @@ def export(job_id: str, body: ExportIn, request: Request) -> DatasetOut:
         try:
             export_logs(files, tmp, only=body.only, task=job.spec["task"])
         except ValueError as e:
-            raise HTTPException(422, f"nothing to export: {e}") from None
+            raise HTTPException(409, f"nothing to export: {e}") from None
         name = body.name or f"{job_id} {body.only or 'all'}"
         return _import(request, tmp, job.spec["task"], name, None, move=True)
     finally:

@@ -185,7 +185,7 @@ def test_a_bad_config_is_refused_by_field():
     from pydantic import ValidationError
 
     with pytest.raises(ValidationError, match="critic_subset"):
-        SACConfig(num_critics=2, critic_subset=3)
+        SACConfig(num_critics=2, critic_subset=0)
     with pytest.raises(ValidationError, match="precision"):
         SACConfig(precision="fp8")
     with pytest.raises(ValidationError, match="hiden"):

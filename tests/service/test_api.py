@@ -30,14 +30,15 @@ TINY = {
 class Service:
     def __init__(self, data_dir: Path, token: str | None = None):
         self.data_dir, self.token = data_dir, token
-        self.port, self.router_port = free_port(), free_port()
+        self.port = free_port()
+        self.router_port = free_port()  # the first of the jobs' router ports
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> None:
         env = {**os.environ, "HILSERVE_DATA_DIR": str(self.data_dir),
                "HILSERVE_PORT": str(self.port), "HILSERVE_MAX_RESTARTS": "2",
-               "HILSERVE_ROUTER_LISTEN": f"tcp/127.0.0.1:{self.router_port}"}  # fmt: skip
+               "HILSERVE_ROUTER_PORTS": f"{self.router_port}-{self.router_port + 3}"}  # fmt: skip
         if self.token:
             env["HILSERVE_API_TOKEN"] = self.token
         log = open(self.data_dir.parent / f"service-{self.port}.log", "ab")  # noqa: SIM115
@@ -108,13 +109,13 @@ def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
             "gama",
         ]
         r = c.post("/v1/jobs", json={"task": "lift", "learner": {"algo": "bc"}})
-        assert r.status_code == 422 and "hilserve train" in r.text
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "datasets"]
         r = c.post("/v1/jobs", json={"task": "lift", "cpu_latency_us": -1})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "cpu_latency_us"]
         r = c.post("/v1/jobs", json={"task": "lift", "cpu_placement": "spread"})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "cpu_placement"]
         r = c.post("/v1/jobs", json={"task": "lift", "datasets": ["ds-nope"]})
-        assert r.status_code == 422 and "unknown dataset id 'ds-nope'" in r.text
+        assert r.status_code == 404 and "no dataset 'ds-nope'" in r.text
         r = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "stack"})
         assert r.status_code == 422 and "observation.state" in r.text
         assert c.get("/v1/jobs/nope").status_code == 404

@@ -61,7 +61,8 @@ def upload(c, data: bytes, name="ds.tar.gz", **form):
 
 def problems(r) -> list[str]:
     assert r.status_code == 422, r.text
-    return r.json()["detail"]["problems"]
+    (item,) = r.json()["detail"]  # pydantic's 422 shape, the problems in its ctx
+    return item["ctx"]["problems"]
 
 
 def test_imports_are_validated_and_nothing_bad_is_kept(service, tmp_path, lift_demos):
@@ -143,12 +144,12 @@ def test_export_round_trip_warm_start_and_guarded_delete(service, tmp_path):
         np.testing.assert_array_equal(obs, tr.obs)
         np.testing.assert_array_equal(act, tr.action)
         r = c.post(f"/v1/jobs/{job['id']}/export", json={"only": "interventions"})
-        assert r.status_code == 422 and "no interventions" in r.text
+        assert r.status_code == 409 and "no interventions" in r.text
 
         # a later job warm-starts from the first job's log
         spec = {**TINY, "datasets": [exported["id"]], "steps": 40, "warm_start": [job["id"]]}
         second = c.post("/v1/jobs", json=spec).json()
-        assert c.post("/v1/jobs", json={**spec, "warm_start": ["nope"]}).status_code == 422
+        assert c.post("/v1/jobs", json={**spec, "warm_start": ["nope"]}).status_code == 404
         done2 = wait_job(c, second["id"], {"succeeded", "failed"})
         assert done2["state"] == "succeeded", done2
         summary = json.loads(

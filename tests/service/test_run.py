@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 
 from learners.config import JobConfig
 from robot_io import cpus
-from robot_io.link import Keys, open_session
+from robot_io.link import Credentials, Keys, open_session
 from robot_io.messages import ActionCommand, DecodeError, TransitionBatch, decode
 from service.runner import JobRunner, role_commands
 
@@ -61,16 +61,24 @@ def test_short_run_logs_everything_and_shrugs_off_malformed_messages(lift_demos,
     runner = JobRunner("e2e", spec, tmp_path / "run", progress=False)
     th, out = start(runner)
     wait_for(lambda: actor_sent(runner) > 0, 240, "the first transitions")
-    # garbage on every key of the job while it runs
+    # the job's router admits only the job's users: no credentials, wrong ones, refused
     keys = Keys("e2e")
-    s = open_session(runner.endpoint)
-    for key in (keys.obs(0), keys.cmd(0), keys.transitions, keys.policy, keys.teleop(0),
-                keys.metrics("actor"), keys.heartbeat("actor", 0)):  # fmt: skip
-        s.put(key, b'{"v": 1, "garbage": true}')
-        s.put(key, b"\xff\x00 not json")
-    replies = list(s.get(keys.reset(0), payload=b"garbage", timeout=10))
-    assert replies and replies[0].ok is None
-    s.close()
+    for creds in (None, Credentials("actor-0", "wrong")):
+        with pytest.raises(Exception, match="Unable to connect"):
+            open_session(runner.endpoint, creds=creds)
+    # garbage on every key of the job while it runs, each from the user who may put there
+    by_user = {"robot-0": [keys.obs(0)], "learner": [keys.policy], "teleop": [keys.teleop(0)],
+               "actor-0": [keys.cmd(0), keys.transitions, keys.metrics("actor"),
+                           keys.heartbeat("actor", 0)]}  # fmt: skip
+    for user, keys_of in by_user.items():
+        s = open_session(runner.endpoint, creds=runner.auth.credentials(user).client())
+        for key in keys_of:
+            s.put(key, b'{"v": 1, "garbage": true}')
+            s.put(key, b"\xff\x00 not json")
+        if user == "actor-0":
+            replies = list(s.get(keys.reset(0), payload=b"garbage", timeout=10))
+            assert replies and replies[0].ok is None
+        s.close()
     th.join(600)
     result = out["result"]
     assert result.ok, result.reason
@@ -257,6 +265,11 @@ def test_placed_jobs_give_each_robot_a_core_and_every_other_process_the_rest():
     )
 
 
-def test_a_bc_job_is_refused_by_the_runner(tmp_path):
-    with pytest.raises(ValueError, match="hilserve train"):
-        JobRunner("bc", JobConfig(learner={"algo": "bc"}), tmp_path, progress=False)
+def test_a_bc_job_runs_offline_as_one_trainer(lift_demos, tmp_path):
+    spec = JobConfig(learner={"algo": "bc", "hidden": (32, 32)}, datasets=[str(lift_demos)],
+                     steps=200, eval={"every": 100, "episodes": 1, "final_episodes": 2})  # fmt: skip
+    result = JobRunner("bc", spec, tmp_path, progress=False).run()
+    assert result.ok, result.reason
+    assert result.summary["final_eval"]["episodes"] == 2 and result.summary["algo"] == "bc"
+    assert (tmp_path / "policy" / "actor.safetensors").exists()
+    assert [e["event"] for e in result.summary["events"]] == ["spawned"]

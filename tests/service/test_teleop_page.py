@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from robot_io.link import Inbox, Keys, open_session
+from robot_io.link import Credentials, Inbox, Keys, open_session
 from robot_io.messages import DecodeError, TeleopCommand, TransitionBatch, decode
 from robot_io.tasks import get_task
 from tests.service.test_api import TINY, Service, wait_job
@@ -58,9 +58,13 @@ def test_the_page_shows_the_robot_and_its_keys_move_the_arm(job):
 
     svc, job_id = job
     keys = Keys(job_id)
-    link = open_session(f"tcp/127.0.0.1:{svc.router_port}")
+    with svc.client() as c:  # the job's own router, as its recorder
+        got = c.get(f"/v1/jobs/{job_id}/credentials", params={"user": "recorder"}).json()
+        token = c.get(f"/v1/jobs/{job_id}/teleop/token").json()["token"]
+    creds = Credentials(got["user"], got["password"])
+    link = open_session(f"tcp/127.0.0.1:{got['port']}", creds=creds)
     sink = Inbox(link, keys.transitions, TransitionBatch)
-    url = f"{svc.url}/v1/jobs/{job_id}/teleop"
+    url = f"{svc.url}/v1/jobs/{job_id}/teleop?token={token}"
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)

@@ -1,0 +1,89 @@
+"""A job's router with the job's credentials and rules (zenoh's usrpwd + access_control): a
+session without them cannot connect; with another role's, its puts on the robot's commands,
+the teleop key, the transitions or the weights are dropped; each role's own traffic flows."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import pytest
+
+from robot_io.auth import JobAuth, grants, users
+from robot_io.link import Credentials, Keys, free_port, open_router, open_session
+
+
+@pytest.fixture()
+def job_router(tmp_path):
+    auth = JobAuth(tmp_path / "credentials", "secure", num_robots=1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint, creds=auth.router())
+    sessions = []
+
+    def session(user: str, peer: bool = False):
+        creds = auth.credentials(user)
+        s = open_session(endpoint, peer=peer, creds=creds if peer else creds.client())
+        sessions.append(s)
+        return s
+
+    yield endpoint, auth, session
+    for s in sessions:
+        s.close()
+    router.close()
+
+
+def test_no_credentials_or_wrong_ones_cannot_connect(job_router):
+    endpoint, auth, _ = job_router
+    for creds in (None, Credentials("robot-0", "wrong"), Credentials("intruder", "x")):
+        with pytest.raises(Exception, match="Unable to connect"):
+            open_session(endpoint, creds=creds)
+    files = sorted(p.name for p in auth.dir.iterdir())
+    assert "users.json" in files and "robot-0.json" in files
+    assert all((auth.dir / f).stat().st_mode & 0o077 == 0 for f in files)  # 0600 each
+
+
+@pytest.mark.parametrize("peer", [False, True])
+def test_each_role_puts_only_on_its_own_keys(job_router, peer):
+    _, _, session = job_router
+    keys = Keys("secure")
+    got: Counter = Counter()
+    robot, actor, learner = session("robot-0", peer), session("actor-0", peer), session("learner")
+    human, teleop = session("human-0"), session("teleop")
+
+    def count(tag):
+        return lambda s: got.update([tag])
+
+    robot.declare_subscriber(keys.cmd(0), count("cmd"))
+    actor.declare_subscriber(keys.teleop(0), count("teleop"))
+    actor.declare_subscriber(keys.policy, count("policy"))
+    learner.declare_subscriber(keys.transitions, count("transitions"))
+    robot.declare_queryable(keys.reset(0), lambda q: (q.reply(q.key_expr, b"obs"), q.drop()))
+    time.sleep(1.0)
+    # their own: each arrives
+    actor.put(keys.cmd(0), b"ok")
+    actor.put(keys.transitions, b"ok")
+    learner.put(keys.policy, b"ok")
+    human.put(keys.teleop(0), b"ok")
+    teleop.put(keys.teleop(0), b"ok")
+    assert [r.ok is not None for r in actor.get(keys.reset(0), timeout=5)] == [True]
+    # another role's: dropped at the router
+    for s in (human, learner, teleop):
+        s.put(keys.cmd(0), b"forged")
+    for s in (human, teleop, robot):
+        s.put(keys.transitions, b"forged")
+    for s in (human, teleop):
+        s.put(keys.policy, b"forged")
+    learner.put(keys.teleop(0), b"forged")
+    time.sleep(1.0)
+    assert got == {"cmd": 1, "transitions": 1, "policy": 1, "teleop": 2}, got
+
+
+def test_every_user_has_grants_and_the_rules_deny_by_default(job_router):
+    _, auth, _ = job_router
+    assert auth.acl["default_permission"] == "deny"
+    keys = Keys("secure")
+    for user in users(1):
+        send, _ = grants(keys, user)
+        assert send, user
+    assert keys.cmd(0) in grants(keys, "actor-0")[0]["put"]
+    assert keys.cmd(0) not in grants(keys, "human-0")[0].get("put", [])
