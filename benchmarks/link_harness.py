@@ -183,8 +183,9 @@ def link_loop(steps: int, row: Row, workdir: Path, alternate=None) -> dict:
     ``alternate(actor_pid)``: a context manager held while the actor runs."""
     from learners.config import JobConfig
     from robot_io import cpus
+    from robot_io.auth import JobAuth
     from robot_io.link import free_port
-    from service.runner import placement, role_commands
+    from service.roles import placement, role_commands
 
     job = f"bench{int(time.time() * 1000) % 10**8}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -197,25 +198,37 @@ def link_loop(steps: int, row: Row, workdir: Path, alternate=None) -> dict:
     cfg.save(spec_path)
     place = placement(cfg, endpoint)
     run_dir = workdir / job
-    cmds = role_commands(job, spec_path, cfg, endpoint, run_dir, place)  # the job's own argv
+    # as a job runs: its own router, which admits only the job's users, each to its own keys
+    auth = JobAuth(run_dir / "credentials", job)
+    creds = auth.dir
+    cmds = role_commands(job, spec_path, cfg, endpoint, run_dir, place, credentials=creds)
     for name, options in row.variants.items():
         base = [*VARIANTS, *options]
-        cmds[name] = role_commands(job, spec_path, cfg, endpoint, run_dir, place, base)[name]
+        variant = role_commands(job, spec_path, cfg, endpoint, run_dir, place, base, creds)
+        cmds[name] = variant[name]
     with cpus.restricted(None if place is None else set(place.shared)):
-        report = _run_link(job, endpoint, cmds, row.record, run_dir / "logs", row.env, alternate)
+        report = _run_link(job, endpoint, cmds, row.record, run_dir / "logs", row.env, alternate,
+                           router_creds=auth.router())  # fmt: skip
     report["cpu_placement"] = place and {"control": place.control, "shared": place.shared}
     return report
 
 
 def _run_link(
-    job: str, endpoint: str, cmds: dict, record: bool, logdir: Path, env, alternate=None
+    job: str,
+    endpoint: str,
+    cmds: dict,
+    record: bool,
+    logdir: Path,
+    env,
+    alternate=None,
+    router_creds=None,
 ) -> dict:
     from robot_io.link import Inbox, Keys, open_router
     from robot_io.liveness import LivenessMonitor
     from robot_io.messages import Heartbeat
     from robot_io.tasks import get_task
 
-    router = open_router(endpoint)
+    router = open_router(endpoint, creds=router_creds)
     keys = Keys(job)
     monitor = LivenessMonitor(router, keys)
     beats = Inbox(router, keys.heartbeat("robot", 0), Heartbeat)

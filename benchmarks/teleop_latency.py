@@ -34,7 +34,7 @@ def measure(pacing: str, commands: int, workdir: Path) -> dict:
     from robot_io.liveness import LivenessMonitor
     from robot_io.messages import Observation, TeleopCommand, encode
     from robot_io.tasks import get_task
-    from service.runner import role_commands
+    from service.roles import role_commands
 
     job = f"tl{pacing}{int(time.time()) % 10**6}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"

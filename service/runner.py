@@ -14,9 +14,9 @@ A process that dies or hangs is reported within a few seconds (``events`` in
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,11 +31,11 @@ from learners.config import JobConfig
 from learners.evaluation import EvalRow, steps_to_threshold
 from learners.metrics import MetricsLog
 from robot_io import cpus
-from robot_io.auth import JobAuth, user_of
-from robot_io.cpus import Placement
+from robot_io.auth import JobAuth
 from robot_io.link import Inbox, Keys, free_port, is_loopback, open_router
 from robot_io.liveness import DIE_WITH_PARENT, LivenessMonitor
 from robot_io.messages import Metrics
+from service.roles import COMMAND, placement, role_commands, write_atomic
 
 METRIC_ROLES = ("actor", "learner", "human")
 """The roles whose metrics rows the runner writes to metrics.jsonl."""
@@ -44,126 +44,8 @@ STEP_SLACK = 100
 human counts evaluation observations too); beyond, it is dropped as absurd."""
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a sibling file and a rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def read_pids(run_dir: Path) -> dict[str, int]:
-    """The processes a runner recorded in ``pids.json`` ({} for a missing, half-written or
-    foreign file: a service must start whatever it finds there)."""
-    try:
-        doc = json.loads((Path(run_dir) / "pids.json").read_text())
-        pids = doc["pids"] if isinstance(doc, dict) and "pids" in doc else doc
-        return {str(k): int(v) for k, v in pids.items()}
-    except (OSError, ValueError, TypeError, AttributeError, KeyError):
-        return {}
-
-
-def stop_leftovers(run_dir: Path, job: str, grace_s: float = 10.0) -> int:
-    """Stop the processes a previous runner of ``job`` left (checked by their command
-    line, so a reused pid is spared): SIGTERM, then SIGKILL for those still there after
-    ``grace_s``. Returns how many there were."""
-    mine = []
-    for pid in read_pids(run_dir).values():
-        try:
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if job in cmdline.split("\0"):
-            mine.append(pid)
-    for pid in mine:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in mine):
-        time.sleep(0.1)
-    for pid in mine:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    (Path(run_dir) / "pids.json").unlink(missing_ok=True)
-    return len(mine)
-
-
 def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
-
-
-def placement(cfg: JobConfig, connect: str) -> Placement | None:
-    """Where the job's threads run (:mod:`robot_io.cpus`), for processes on this machine;
-    None: the scheduler decides."""
-    if cfg.cpu_placement == "none" or not is_loopback(connect):
-        return None
-    return cpus.plan(cfg.num_actors, shared_min=cpus.SHARED_MIN[cfg.cpu_placement])
-
-
-COMMAND = [sys.executable, "-m", "service.cli"]
-"""How the runner starts a role's process (``hilserve <role> ...`` in a fresh interpreter)."""
-
-
-def user_for(name: str) -> str:
-    """The link user of a process (``robot/0`` -> ``robot-0``, ``learner/0`` -> ``learner``)."""
-    role, _, i = name.partition("/")
-    return user_of(role, int(i))
-
-
-def role_commands(
-    job: str,
-    spec_path: Path,
-    spec: JobConfig,
-    connect: str,
-    run_dir: Path,
-    place: Placement | None = None,
-    base: list[str] = COMMAND,
-    credentials: Path | None = None,
-) -> dict:
-    """The argv of every process of a job, by name (``robot/0``, ``actor/0``...); with
-    ``place``, each process's ``--cpus`` and each robot's ``--control-cpu``; with
-    ``credentials`` (a :class:`~robot_io.auth.JobAuth` directory), each process's
-    ``--credentials``. ``base`` is the command each argv starts with."""
-    common = ["--job", job, "--connect", connect]
-    cmds = {
-        "recorder/0": [
-            *base,
-            "record",
-            *common,
-            "--out",
-            str(run_dir / "logs"),
-            "--spec",
-            str(spec_path),
-        ],
-        "learner/0": [*base, "learner", *common, "--spec", str(spec_path), "--out", str(run_dir)],
-    }
-    for i in range(spec.num_actors):
-        cmds[f"robot/{i}"] = [
-            *base, "robot", *common, "--task", spec.task, "--index", str(i),
-            "--pacing", spec.pacing, "--reward", spec.reward,
-            "--camera-hz", str(spec.camera_hz),
-        ]  # fmt: skip
-        us = -1 if spec.cpu_latency_us is None else spec.cpu_latency_us
-        cmds[f"robot/{i}"] += ["--cpu-latency-us", str(us)]
-    if spec.interventions == "scripted":
-        for i in range(spec.num_actors):
-            cmds[f"human/{i}"] = [
-                *base, "human", *common, "--spec", str(spec_path), "--robot", str(i)
-            ]  # fmt: skip
-    for i in range(spec.num_actors):
-        cmds[f"actor/{i}"] = [*base, "actor", *common, "--spec", str(spec_path), "--index", str(i)]
-    if spec.link == "peer" and is_loopback(connect):
-        for name, argv in cmds.items():
-            if name.startswith(("robot/", "actor/", "recorder/")):
-                argv.append("--peer")
-    if place is not None:
-        for name, argv in cmds.items():
-            argv += ["--cpus", cpus.format_cpus(place.shared)]
-            if name.startswith("robot/"):
-                argv += ["--control-cpu", str(place.control[int(name.split("/")[1])])]
-    if credentials is not None:
-        for name, argv in cmds.items():
-            argv += ["--credentials", str(Path(credentials) / f"{user_for(name)}.json")]
-    return cmds
 
 
 @dataclass
@@ -192,6 +74,7 @@ class JobRunner:
         max_restarts: int = 0,
         on_update=None,
         allow_placement: bool = True,
+        min_free_mb: int = 1024,
     ):
         """The runner opens the job's own router on ``host``:``port`` (a free port by
         default; ``0.0.0.0`` lets robots on other machines in), which admits only the job's
@@ -201,8 +84,10 @@ class JobRunner:
         checkpoint, an actor continues its numbering). ``on_update(kind, **info)`` is called
         from the runner's thread on state changes and progress. ``allow_placement`` False:
         place no threads, whatever the spec says (the service: another job holds the
-        isolated cores)."""
+        isolated cores). ``min_free_mb``: the job stops, saying why, when the run directory's
+        disk has less free (its log and checkpoints would be lost to a full disk)."""
         self.job, self.spec = job, spec
+        self.min_free_bytes = min_free_mb << 20
         self.allow_placement = allow_placement
         self.max_restarts = max_restarts
         self.restarts = 0
@@ -451,6 +336,11 @@ class JobRunner:
             if self.cancel.is_set():
                 self.event("cancelled")
                 return "cancelled"
+            if (free := shutil.disk_usage(self.dir).free) < self.min_free_bytes:
+                why = (f"disk almost full: {free >> 20} MiB free under {self.dir} (the job "
+                       f"stops below {self.min_free_bytes >> 20} MiB; its checkpoint stays)")  # fmt: skip
+                self.event("disk full", free_mib=free >> 20)
+                return why
             for name, p in list(self.procs.items()):
                 code = p.poll()
                 problem = None

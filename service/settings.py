@@ -42,6 +42,8 @@ class Settings(BaseSettings):
     trusted_origins: list[str] | None = None
     """Origins a browser may call the API and the teleop WebSocket from (a JSON list of
     ``scheme://host:port``). Default: http(s) on any trusted host."""
+    min_free_mb: int = Field(1024, ge=0)
+    """A running job stops, saying why, when its disk has less free space than this."""
     max_restarts: int = Field(3, ge=0)
     """Restarts of a crashed robot or actor (learner: from its checkpoint) per job."""
 

@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 from learners.config import JobConfig
-from service.runner import JobRunner, stop_leftovers
+from service.roles import stop_leftovers
+from service.runner import JobRunner
 from service.settings import Settings
 from service.store import JobState, Store
 
@@ -148,6 +149,7 @@ class Supervisor:
         runner = JobRunner(
             job.id, spec, job.run_dir, port=port, host=self.settings.router_host, progress=False,
             max_restarts=self.settings.max_restarts, on_update=on_update, allow_placement=allow,
+            min_free_mb=self.settings.min_free_mb,
         )  # fmt: skip
         self.runners[job.id] = runner
 

@@ -3,6 +3,7 @@ over HTTP, with real job processes behind it."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -209,5 +210,84 @@ def test_token_is_required_when_set(tmp_path):
         assert httpx.get(svc.url + "/v1/jobs", headers=bad).status_code == 401
         with svc.client() as c:
             assert c.get("/v1/jobs").status_code == 200
+    finally:
+        svc.stop()
+
+
+def test_sigterm_stops_a_service_with_a_realtime_job_within_seconds(tmp_path, lift_demos):
+    """As docker stop or systemd would: the service exits promptly, its job's processes with
+    it, and the job stays running in the store to resume at the next start."""
+    svc = Service(tmp_path / "data")
+    svc.start()
+    with svc.client() as c:
+        ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+        r = c.post("/v1/jobs", json={**TINY, "datasets": [ds["id"]], "steps": 100_000,
+                                     "pacing": "realtime"})  # fmt: skip
+        job = r.json()
+        wait_job(c, job["id"], {"running"})
+        t0 = time.monotonic()
+        while c.get(f"/v1/jobs/{job['id']}").json()["env_steps"] == 0:
+            assert time.monotonic() - t0 < 180
+            time.sleep(0.3)
+        # a watcher holds the event stream open, as `hilserve jobs watch` does
+        stream = httpx.Client(base_url=svc.url, timeout=None)
+        resp = stream.send(stream.build_request("GET", f"/v1/jobs/{job['id']}/events"), stream=True)
+    run_dir = svc.data_dir / "jobs" / job["id"]
+    children = json.loads((run_dir / "pids.json").read_text())["pids"]
+    t = time.monotonic()
+    svc.proc.send_signal(signal.SIGTERM)
+    svc.proc.wait(30)
+    took = time.monotonic() - t
+    resp.close()
+    stream.close()
+    assert took < 20, took
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(
+        Path(f"/proc/{p}").exists() for p in children.values()
+    ):
+        time.sleep(0.2)
+    assert not any(Path(f"/proc/{p}").exists() for p in children.values())
+    svc.start()
+    try:
+        with svc.client() as c:
+            after = c.get(f"/v1/jobs/{job['id']}").json()
+            assert after["state"] in {"queued", "starting", "running"}, after
+    finally:
+        with svc.client() as c:
+            c.post(f"/v1/jobs/{job['id']}/cancel")
+        svc.stop()
+
+
+def test_the_http_guards_refuse_foreign_hosts_origins_and_streamed_oversized_bodies(service):
+    url = service.url
+    assert httpx.get(url + "/v1/health", headers={"Host": "evil.example"}).status_code == 400
+    evil = {"Origin": "http://evil.example"}
+    assert httpx.get(url + "/v1/health", headers=evil).status_code == 403
+    ok = {"Origin": url}
+    assert httpx.get(url + "/v1/health", headers=ok).status_code == 200
+
+    def chunks():  # no Content-Length: the limit holds on the stream itself
+        for _ in range(40):
+            yield b" " * 65_536
+
+    r = httpx.post(url + "/v1/jobs", content=chunks(),
+                   headers={"Content-Type": "application/json"})  # fmt: skip
+    assert r.status_code == 413, r.text
+
+
+def test_the_teleop_page_takes_the_jobs_own_token_not_the_admin_token(tmp_path, lift_demos):
+    svc = Service(tmp_path / "data", token="s3cret")
+    svc.start()
+    try:
+        with svc.client() as c:
+            ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+            job = submit(c, ds["id"], 100)
+            access = c.get(f"/v1/jobs/{job['id']}/teleop/token").json()
+            c.post(f"/v1/jobs/{job['id']}/cancel")
+        page = f"{svc.url}/v1/jobs/{job['id']}/teleop"
+        assert httpx.get(page, params={"token": "s3cret"}).status_code == 401  # admin: no
+        assert httpx.get(page, params={"token": access["token"]}).status_code == 200
+        assert httpx.get(svc.url + access["url"]).status_code == 200
+        assert access["token"] != "s3cret"
     finally:
         svc.stop()

@@ -1,48 +1,37 @@
-"""Property-based fuzzing of the REST API from its own OpenAPI schema (schemathesis +
-hypothesis) against a real uvicorn server: no input may produce a 5xx.
-
-schemathesis' pytest plugin does not run under pytest 9 (it reads ``Function._nodeid``), so
-each operation's strategy is driven by hypothesis directly."""
+"""The API keeps its contract: schemathesis' CLI (``st run --checks all``) against the real
+service's own ``/openapi.json``, a tokenless service and one with a token, jobs accepted but
+not started (``HILSERVE_START_JOBS=false``). Any failure of any check fails the test: a 5xx,
+an undocumented status or body, a valid request refused, an invalid one accepted, a
+declared security scheme the service ignores."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
-import schemathesis
-from hypothesis import HealthCheck, given, settings
-from schemathesis.checks import not_a_server_error
 
 from tests.service.test_api import Service
 
+ST = str(Path(sys.executable).parent / "st")
 
-@pytest.fixture(scope="module")
-def service_url(tmp_path_factory):
+
+@pytest.mark.parametrize("token", [None, "fuzz-token"])
+def test_schemathesis_finds_no_failure(tmp_path, token):
     os.environ["HILSERVE_START_JOBS"] = "false"  # accept and queue jobs, start none
-    svc = Service(tmp_path_factory.mktemp("fuzz") / "data")
+    svc = Service(tmp_path / "data", token=token)
     try:
         svc.start()
     finally:
         os.environ.pop("HILSERVE_START_JOBS")
-    yield svc.url
-    svc.stop()
-
-
-def test_no_input_makes_the_service_fail(service_url):
-    schema = schemathesis.openapi.from_url(service_url + "/openapi.json")
-    tested, calls = [], []
-    for result in schema.get_all_operations():
-        op = result.ok()
-
-        @given(case=op.as_strategy())
-        @settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck),
-                  database=None)  # fmt: skip
-        def fuzz(case):
-            resp = case.call_and_validate(base_url=service_url, checks=[not_a_server_error])
-            calls.append(resp.status_code)
-
-        fuzz()
-        tested.append(f"{op.method.upper()} {op.path}")
-    assert len(tested) >= 15, tested  # every route was exercised
-    assert len(calls) >= 10 * len(tested)
-    assert any(c == 422 for c in calls) and any(c < 300 for c in calls)  # both sides reached
+    try:
+        cmd = [ST, "run", "--checks", "all", "--max-examples", "25", "--seed", "1",
+               "--no-color", f"{svc.url}/openapi.json"]  # fmt: skip
+        if token:
+            cmd += ["--header", f"Authorization: Bearer {token}"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stdout[-6000:] + p.stderr[-2000:]
+    finally:
+        svc.stop()

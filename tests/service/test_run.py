@@ -18,7 +18,8 @@ from learners.config import JobConfig
 from robot_io import cpus
 from robot_io.link import Credentials, Keys, open_session
 from robot_io.messages import ActionCommand, DecodeError, TransitionBatch, decode
-from service.runner import JobRunner, role_commands
+from service.roles import role_commands
+from service.runner import JobRunner
 
 
 def small_spec(demos, steps: int, **kw) -> JobConfig:
@@ -245,7 +246,7 @@ def test_robot_processes_get_the_jobs_cpu_latency_request():
 
 def test_placed_jobs_give_each_robot_a_core_and_every_other_process_the_rest():
     from robot_io.cpus import Placement
-    from service.runner import placement
+    from service.roles import placement
 
     spec = JobConfig().model_copy(update={"num_actors": 2})
     assert spec.cpu_placement == "auto"  # the default: isolate where robots + 2 cores
