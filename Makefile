@@ -6,8 +6,9 @@ UV      := .tools/bin/uv
 VENV    := .venv
 BIN     := $(VENV)/bin
 STEPS   ?= 30000
-DEMOS   ?= data/demos/lift
-RUN     ?= runs/lift-$(shell date +%Y%m%d-%H%M%S)
+TASK    ?= lift
+DEMOS   ?= data/demos/$(TASK)
+RUN     ?= runs/$(TASK)-$(shell date +%Y%m%d-%H%M%S)
 
 .PHONY: setup browser demo run train test lint format bench clean
 
@@ -25,19 +26,20 @@ $(VENV)/.synced: pyproject.toml uv.lock Makefile | $(UV)
 
 setup: $(VENV)/.synced
 
-# The main job: start the service, record + import demos, submit a lift job, watch it.
+# The main job: start the service, record + import demos, submit a job (TASK=lift, stack or
+# pick_place_can), watch it.
 demo: setup
-	$(BIN)/hilserve demo --steps $(STEPS) --demos-dir $(DEMOS)
+	$(BIN)/hilserve demo --task $(TASK) --steps $(STEPS) --demos-dir $(DEMOS)
 
 # The same job without the service: `hilserve run` (router + processes) directly.
 run: setup
-	$(BIN)/hilserve demos record --task lift --episodes 20 --out $(DEMOS) --overwrite
-	$(BIN)/hilserve run --task lift --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
+	$(BIN)/hilserve demos record --task $(TASK) --episodes 20 --out $(DEMOS) --overwrite
+	$(BIN)/hilserve run --task $(TASK) --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
 
 # The same learning in one process (the reference loop of the learning benchmark).
 train: setup
-	$(BIN)/hilserve demos record --task lift --episodes 20 --out $(DEMOS) --overwrite
-	$(BIN)/hilserve train --task lift --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
+	$(BIN)/hilserve demos record --task $(TASK) --episodes 20 --out $(DEMOS) --overwrite
+	$(BIN)/hilserve train --task $(TASK) --demos $(DEMOS) --steps $(STEPS) --out $(RUN)
 
 lint: setup
 	$(BIN)/ruff check .

@@ -391,6 +391,7 @@ class JobRunner:
             "reason": reason,
             "wall_s": wall,
             "final_eval": self.evals[-1] if self.evals else None,
+            "initial_eval": self.evals[0] if self.evals and self.evals[0]["step"] == 0 else None,
             "steps_to_90": steps_to_threshold(self.evals, 0.9),
             "evals": self.evals,
             "lost_transitions": learner.get("lost"),

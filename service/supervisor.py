@@ -21,6 +21,11 @@ from service.runner import JobRunner
 from service.settings import Settings
 from service.store import JobState, Store
 
+RESULT_KEYS = ("initial_eval", "final_eval", "steps_to_90", "lost_transitions", "wall_s",
+               "restarts")  # fmt: skip
+"""What a finished job's ``result`` holds (``GET /v1/jobs/{id}``): the pre-trained policy's
+evaluation at step 0 beside the final one."""
+
 
 class Supervisor:
     def __init__(self, settings: Settings, store: Store):
@@ -171,7 +176,7 @@ class Supervisor:
                 state, reason = JobState.failed, result.reason
             self.store.update_job(
                 job.id, state=state, reason=reason, finished_at=time.time(),
-                result={k: result.summary.get(k) for k in ("final_eval", "steps_to_90", "lost_transitions", "wall_s", "restarts")},
+                result={k: result.summary.get(k) for k in RESULT_KEYS},
             )  # fmt: skip
             self._wake.set()
 

@@ -47,13 +47,14 @@ def check(resp):
 
 
 def _job_table(jobs: list[dict]) -> Table:
-    t = Table("id", "state", "task", "env steps", "final success", "reason")
+    t = Table("id", "state", "task", "env steps", "step 0", "final success", "reason")
     for j in jobs:
-        ev = (j.get("result") or {}).get("final_eval") or {}
+        res = j.get("result") or {}
+        ev, ev0 = res.get("final_eval") or {}, res.get("initial_eval") or {}
         succ = f"{ev['success_rate']:.0%} of {ev['episodes']}" if ev else "-"
         t.add_row(
             j["id"], j["state"], j["spec"]["task"], f"{j['env_steps']}/{j['spec']['steps']}",
-            succ, j.get("reason") or "",
+            f"{ev0['success_rate']:.0%}" if ev0 else "-", succ, j.get("reason") or "",
         )  # fmt: skip
     return t
 

@@ -49,21 +49,26 @@ def serve(
 
 @app.command()
 def demo(
-    steps: Annotated[int, typer.Option(min=1, help="Env-step budget of the lift job.")] = 30_000,
+    steps: Annotated[int, typer.Option(min=1, help="Env-step budget of the job.")] = 30_000,
+    task: Annotated[str, typer.Option(help="lift, stack or pick_place_can.")] = "lift",
     data_dir: Annotated[Path, typer.Option(help="The service's data directory.")] = Path(
         "data/service"
     ),
-    demos_dir: Annotated[Path, typer.Option(help="Where to record the demos.")] = Path(
-        "data/demos/lift"
-    ),
+    demos_dir: Annotated[
+        Path | None, typer.Option(help="Where to record the demos (data/demos/TASK).")
+    ] = None,
     port: Annotated[int, typer.Option(help="API port.")] = 8000,
 ) -> None:
-    """The main job end to end: start the service, record 20 scripted lift demos, import
-    them, submit a lift job, watch it to its end, print the success table, stop."""
+    """The main job end to end: start the service, record 20 scripted demos of the task,
+    import them, submit a job, watch it to its end, print the success table, stop."""
     import httpx
 
     from demos.dataset import record_demos
+    from robot_io.tasks import TASKS
 
+    if task not in TASKS:
+        fail(f"unknown task {task!r}; registered: {', '.join(sorted(TASKS))}")
+    demos_dir = demos_dir or Path("data/demos") / task
     url = f"http://127.0.0.1:{port}"
     env = {**os.environ, "HILSERVE_DATA_DIR": str(data_dir), "HILSERVE_PORT": str(port)}
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -73,8 +78,8 @@ def demo(
         stderr=subprocess.STDOUT,
     )  # fmt: skip
     try:
-        console.print(f"recording 20 scripted lift demos to {demos_dir} ...")
-        record_demos("lift", 20, demos_dir, noise=0.1, seed=0, overwrite=True)
+        console.print(f"recording 20 scripted {task} demos to {demos_dir} ...")
+        record_demos(task, 20, demos_dir, noise=0.1, seed=0, overwrite=True)
         t0 = time.monotonic()
         while True:
             try:
@@ -85,11 +90,15 @@ def demo(
                     fail(f"the service did not start; see {data_dir / 'service.log'}")
                 time.sleep(0.3)
         with client(url) as c:
-            body = {"path": str(demos_dir.resolve()), "task": "lift", "name": "lift scripted demos"}
+            body = {
+                "path": str(demos_dir.resolve()),
+                "task": task,
+                "name": f"{task} scripted demos",
+            }
             ds = check(c.post("/v1/datasets", json=body))
             console.print(f"imported dataset {ds['id']}: {ds['stats']['transitions']} transitions")
             job = check(
-                c.post("/v1/jobs", json={"task": "lift", "datasets": [ds["id"]], "steps": steps})
+                c.post("/v1/jobs", json={"task": task, "datasets": [ds["id"]], "steps": steps})
             )
         console.print(f"submitted job {job['id']}; watching (API: {url}/docs)")
         try:

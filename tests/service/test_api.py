@@ -291,3 +291,32 @@ def test_the_teleop_page_takes_the_jobs_own_token_not_the_admin_token(tmp_path, 
         assert access["token"] != "s3cret"
     finally:
         svc.stop()
+
+
+def test_stack_and_pick_place_can_jobs_run_through_the_service(tmp_path):
+    """The longer tasks end to end for a few hundred steps: their demos imported, their jobs
+    (with the simulated human) run, the step-0 evaluation reported beside the final one."""
+    from demos.dataset import record_demos
+
+    svc = Service(tmp_path / "data")
+    svc.start()
+    try:
+        with svc.client() as c:
+            jobs = []
+            for task in ("stack", "pick_place_can"):
+                root = tmp_path / task
+                record_demos(task, 2, root, noise=0.05, seed=0)
+                ds = c.post("/v1/datasets", json={"path": str(root), "task": task}).json()
+                body = {**TINY, "task": task, "datasets": [ds["id"]], "steps": 250,
+                        "interventions": "scripted"}  # fmt: skip
+                r = c.post("/v1/jobs", json=body)
+                assert r.status_code == 201, r.text
+                jobs.append(r.json()["id"])
+            for job_id in jobs:
+                done = wait_job(c, job_id, {"succeeded", "failed"}, timeout=900)
+                assert done["state"] == "succeeded", done
+                res = done["result"]
+                assert res["initial_eval"]["step"] == 0 and res["final_eval"]["episodes"] == 2
+                assert res["lost_transitions"] == 0
+    finally:
+        svc.stop()

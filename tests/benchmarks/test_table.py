@@ -1,0 +1,39 @@
+"""The results table's figures from a run's rows, and its Markdown and PNGs."""
+
+from types import SimpleNamespace
+
+from benchmarks.table import human_effort, job_config, stable_step
+from benchmarks.table_report import write_report
+
+
+def test_stable_90_is_the_first_90_that_no_later_evaluation_falls_below_80_from():
+    ev = [{"step": s, "success_rate": r} for s, r in
+          ((0, 0.5), (10, 0.95), (20, 0.7), (30, 0.9), (40, 0.85), (50, 1.0))]  # fmt: skip
+    assert stable_step(ev) == 30  # 10 reached 90% but 20 fell to 70%
+    assert stable_step(ev[:3]) is None
+
+
+def test_the_humans_share_in_the_first_and_last_tenth_and_its_total():
+    rows = [{"kind": "episode", "step": s, "length": 10, "interventions": h}
+            for s, h in ((10, 8), (100, 2), (950, 1), (1000, 0))]  # fmt: skip
+    got = human_effort(rows, steps=1000)
+    assert got == {"human_steps": 11, "human_share_first": 0.5, "human_share_last": 0.05}
+
+
+def test_the_job_configs_of_a_row_and_the_report(tmp_path):
+    args = SimpleNamespace(steps=None, eval_every=None, episodes=20, bc_steps=500)
+    sac = job_config("stack", "sac+human", 2, ["ds-1"], args)
+    assert sac["steps"] == 100_000 and sac["interventions"] == "scripted" and sac["seed"] == 2
+    assert job_config("lift", "bc", 0, ["d"], args)["learner"] == {"algo": "bc"}
+    runs = [
+        {"task": "lift", "method": m, "seed": s, "step0": 0.6, "stable_90": 5000,
+         "final": {"success_rate": 0.9 + 0.01 * s, "cycle_time_s": 1.5}, "wall_s": 600,
+         "curve": [(0, 0.6), (5000, 0.95)], "human_share_first": 0.5, "human_share_last": 0.1,
+         "human_steps": 300}
+        for m in ("bc", "sac", "sac+human") for s in (0, 1, 2)
+    ]  # fmt: skip
+    md = write_report(runs, {"lift": {"job": "j", "ok": True, "summary": "3 episodes"}}, args,
+                      img_dir=tmp_path)  # fmt: skip
+    assert "| SAC + demos + interventions | **91%** (90%, 91%, 92%)" in md
+    assert "50% -> 10%, 300 steps" in md and "passed" in md
+    assert (tmp_path / "results_lift.png").read_bytes()[:4] == b"\x89PNG"
