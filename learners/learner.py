@@ -35,7 +35,7 @@ from learners.core import LearnerCore
 from learners.evaluation import EvalRow
 from robot_io.link import Inbox, Keys
 from robot_io.liveness import Presence
-from robot_io.logs import LogFiles, transition_batches
+from robot_io.logs import LogFiles, job_record
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode
 
 RECENT_VERSIONS = 32
@@ -90,6 +90,7 @@ class Learner:
         self.published_at = (-1, -1)
         self._seq = 0
         self.logs = self.out / "logs"
+        self._renumbered = False
         self._held: list[TransitionBatch] = []  # live batches behind a gap, waiting on the log
         self._gap_since = 0.0
 
@@ -210,12 +211,20 @@ class Learner:
 
     def refill(self) -> int:
         """Ingest every transition the job's log holds beyond what this learner has (each
-        actor's numbering tells); returns how many."""
+        actor's numbering tells), and number the next weights past every version the log
+        holds (a learner that published after its checkpoint must not be undercut: actors
+        keep the newest version they saw). Returns how many transitions it took."""
         files = sorted(self.logs.glob("*.mcap")) if self.logs.is_dir() else []
+        if not files:
+            return 0
+        record = job_record(LogFiles(files))
         before = self.transitions
-        for b in transition_batches(LogFiles(files)) if files else ():
+        for b in record.batches:
             if b.first + b.n > self.next_index.get(b.actor, 0):
                 self.ingest(b)
+        if record.policy_version > self.version:
+            self.version = record.policy_version  # the next publication is one past it
+            self._renumbered = True
         self.counters["refilled"] += self.transitions - before
         return self.transitions - before
 
@@ -250,7 +259,8 @@ class Learner:
         if not self.core.pretrained:
             self.pretrain()
         self.refill()  # what was recorded after the checkpoint (a restart loses none of it)
-        self.publish(new_version=self.version == 0)  # a resumed learner keeps its version
+        # a resumed learner keeps its version, unless the log says it had gone further
+        self.publish(new_version=self.version == 0 or self._renumbered)
         self.presence.beat("running")
         t_up = 0.0
         while not stop.is_set():

@@ -19,7 +19,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from robot_io.messages import DecodeError, TransitionBatch, decode
+from robot_io.messages import DecodeError, PolicyVersion, TransitionBatch, decode
 
 
 @dataclass(frozen=True)
@@ -100,17 +100,33 @@ class LogFiles:
             self.job_spec = self.job_spec or reader.job_spec()
 
 
-def transition_batches(logs: LogFiles) -> list[TransitionBatch]:
-    """The :class:`TransitionBatch` messages of a job's log (those that decode), one per
-    ``(actor, first)`` (a batch resent is logged twice), in each actor's numbering order:
-    what the learner trained on, for warm starts, exports and a restarted learner."""
+@dataclass
+class JobRecord:
+    """What a job's log says the learner was sent and what it published."""
+
+    batches: list[TransitionBatch]
+    """The transition batches, one per ``(actor, first)``, in each actor's numbering order."""
+    policy_version: int
+    """The newest weights version the log holds (0: none)."""
+
+
+def job_record(logs: LogFiles) -> JobRecord:
+    """One pass over a job's log: its :class:`TransitionBatch` messages (those that decode;
+    a batch resent is logged twice, kept once) and the newest policy version published."""
     batches: dict[tuple[int, int], TransitionBatch] = {}
+    version = 0
     for m in logs:
-        if not m.topic.endswith("/transitions"):
-            continue
         try:
-            b = decode(TransitionBatch, m.data)
+            if m.topic.endswith("/transitions"):
+                b = decode(TransitionBatch, m.data)
+                batches[(b.actor, b.first)] = b
+            elif m.topic.endswith("/policy/version"):
+                version = max(version, decode(PolicyVersion, m.data).version)
         except DecodeError:
             continue  # the learner dropped it too
-        batches[(b.actor, b.first)] = b
-    return [batches[k] for k in sorted(batches)]
+    return JobRecord([batches[k] for k in sorted(batches)], version)
+
+
+def transition_batches(logs: LogFiles) -> list[TransitionBatch]:
+    """What the learner trained on, for warm starts and exports (:func:`job_record`)."""
+    return job_record(logs).batches
