@@ -297,7 +297,8 @@ def main() -> None:
         if service is not None:
             service.close()
     (out / "results.json").write_text(json.dumps({"runs": results, "verified": verified}, indent=2))
-    md = write_report(results, verified, args, img_dir=args.img or out)
+    md = write_report(results, verified, args, img_dir=args.img or out,
+                      doc_dir=args.doc.parent if args.doc else None)  # fmt: skip
     if args.doc:
         args.doc.write_text(md)
     print(md)

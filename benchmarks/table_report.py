@@ -83,8 +83,13 @@ def plot_task(task: str, runs: list[dict], out: Path) -> Path:
     return path
 
 
-def write_report(results: list[dict], verified: dict, args, img_dir: Path) -> str:
-    """The Markdown of the table (one section per task) and a PNG per task in ``img_dir``."""
+def write_report(
+    results: list[dict], verified: dict, args, img_dir: Path, doc_dir: Path | None = None
+) -> str:
+    """The Markdown of the table (one section per task) and a PNG per task in ``img_dir``,
+    linked relative to ``doc_dir`` (where the Markdown goes; default ``img_dir``)."""
+    import os
+
     img_dir.mkdir(parents=True, exist_ok=True)
     lines = ["# Results", ""]
     lines.append(
@@ -92,7 +97,10 @@ def write_report(results: list[dict], verified: dict, args, img_dir: Path) -> st
         "(`python -m benchmarks.table`): the SAC rows are jobs submitted to the service over "
         "REST, robot, actor, learner, recorder and simulated human as separate processes over "
         "zenoh. 20 noisy scripted demos per task (the same for every method); medians of the "
-        "seeds with the per-seed figures beside them; state observations; this 2-core CPU."
+        "seeds with the per-seed figures beside them; state observations; this 2-core CPU. "
+        "Final success is over fresh seeds no evaluation used; env steps to stable 90% count "
+        "to the first evaluation at >= 90% after which none falls below 80%; BC trains "
+        f"{args.bc_steps:,} gradient steps offline."
     )
     lines.append("")
     for task in dict.fromkeys(r["task"] for r in results):
@@ -104,7 +112,7 @@ def write_report(results: list[dict], verified: dict, args, img_dir: Path) -> st
             if m:
                 lines.append("| " + " | ".join(row(m)) + " |")
         png = plot_task(task, runs, img_dir)
-        lines += ["", f"![{task} curves]({png.name if img_dir == Path('.') else png})", ""]
+        lines += ["", f"![{task} curves]({os.path.relpath(png, doc_dir or img_dir)})", ""]
         if task in verified:
             v = verified[task]
             lines.append(
