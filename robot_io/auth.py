@@ -96,6 +96,12 @@ def acl(keys: Keys, num_robots: int) -> dict:
     rules, subjects, policies = [], [], []
     for user in users(num_robots):
         send, recv = grants(keys, user)
+        # a publisher sends only while it knows of a matching subscriber (zenoh's
+        # write-side filtering), a querier only to known queryables: each user hears the
+        # job's declarations (a declaration grants nothing; the data rules still apply).
+        # The rules match a message's key by inclusion, so a wildcard subscription
+        # (the recorder's ``hil/<job>/**``) needs the job's whole key space here.
+        recv = {**recv, "declare_subscriber": [keys.all], "declare_queryable": [keys.all]}
         ids = []
         for flow, grant in (("ingress", send), ("egress", recv)):
             for kind, ks in grant.items():

@@ -87,3 +87,25 @@ def test_every_user_has_grants_and_the_rules_deny_by_default(job_router):
         assert send, user
     assert keys.cmd(0) in grants(keys, "actor-0")[0]["put"]
     assert keys.cmd(0) not in grants(keys, "human-0")[0].get("put", [])
+
+
+@pytest.mark.parametrize("peer", [False, True])
+def test_a_declared_publishers_stream_keeps_flowing_to_wildcard_subscribers(job_router, peer):
+    """zenoh's publishers send only while they know of a subscriber: the rules must let the
+    job's declarations (the recorder's ``hil/<job>/**``, the runner's heartbeat/**) reach
+    every user, or a stream stops after its first message."""
+    endpoint, auth, session = job_router
+    keys = Keys("secure")
+    got: Counter = Counter()
+    recorder = session("recorder")
+    recorder.declare_subscriber(keys.all, lambda s: got.update([str(s.key_expr)]))
+    robot = session("robot-0", peer)
+    pub = robot.declare_publisher(keys.heartbeat("robot", 0))
+    obs = robot.declare_publisher(keys.obs(0))
+    time.sleep(0.5)
+    for _ in range(20):
+        pub.put(b"beat")
+        obs.put(b"obs")
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert got[keys.heartbeat("robot", 0)] == 20 and got[keys.obs(0)] == 20, got
