@@ -17,7 +17,7 @@ class MetricsLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "a", buffering=1)  # noqa: SIM115 (closed by close())
 
-    def write(self, kind: str, step: int, **values) -> dict:
+    def write(self, kind: str, step: int, /, **values) -> dict:
         """Append one row; the row's own ``kind``, ``step`` and ``time`` win over
         ``values`` of the same name."""
         row = {**values, "kind": kind, "step": step, "time": time.time()}

@@ -308,7 +308,7 @@ class JobRunner:
         # the row's own fields win over values of the same name (a sender cannot forge them)
         self.log.write(m.row, m.step, **{**m.values, "role": m.role, "index": m.index})
         if m.role == "actor" and m.row == "eval":
-            self.evals.append({"step": m.step, **m.values})
+            self.evals.append({**m.values, "step": m.step})
         if m.role == "actor" and m.row == "episode":
             self.on_update("progress", env_steps=m.step)
         if bar is not None and m.role == "actor" and m.row == "episode":

@@ -63,3 +63,14 @@ def test_scripted_policy_cycle_time_is_reported():
 
     res = evaluate(ExpertActor(), env, 2)
     assert res.success_rate == 1.0 and 0.5 < res.cycle_time_s < 5.0
+
+
+def test_a_metrics_row_keeps_its_own_kind_step_and_time_whatever_its_values_say(tmp_path):
+    from learners.metrics import MetricsLog, read_metrics
+
+    log = MetricsLog(tmp_path / "m.jsonl")
+    log.write("episode", 5, kind="eval", step=10**18, time=9e18, success=1.0)
+    log.close()
+    (row,) = read_metrics(tmp_path / "m.jsonl")
+    assert (row["kind"], row["step"], row["success"]) == ("episode", 5, 1.0)
+    assert row["time"] < 9e18
