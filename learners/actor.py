@@ -245,7 +245,13 @@ class Actor:
         cfg = self.cfg
         t0 = time.time()
         swap = self.maybe_swap if train else None
-        o = self.robot.reset(episode, seed, cfg.step_timeout_s, idle=swap)
+
+        def idle() -> None:  # while the reset waits: heartbeats go on, weights swap in
+            self.presence.beat()
+            if swap is not None:
+                swap()
+
+        o = self.robot.reset(episode, seed, cfg.step_timeout_s, idle=idle)
         ret, steps = 0.0, 0
         interventions, takeovers0 = 0, self.counters["teleop.takeovers"]
         label: str | None = None

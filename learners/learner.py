@@ -134,6 +134,7 @@ class Learner:
         self.policy_pub.put(self._payload)
         self.published_at = (self.updates, self.transitions)
         self.counters["published"] += 1
+        self.counters["version"] = self.version  # the runner believes evaluations up to it
 
     def serve_queries(self) -> None:
         while True:

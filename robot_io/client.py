@@ -36,6 +36,10 @@ class RobotUnavailable(RuntimeError):
     pass
 
 
+RETRY_S = 0.1
+"""How long a reset waits before asking again when its query ended at once."""
+
+
 class RobotClient:
     """The actor's view of one robot: ``reset`` (a query) and ``step`` (command -> obs)."""
 
@@ -70,6 +74,7 @@ class RobotClient:
         req = ResetRequest(seq=self._seq, robot=self.index, episode=episode, seed=seed)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
+            asked = time.monotonic()
             for reply in self._query(encode(req), min(timeout, 5.0), idle):
                 if reply.ok is None:
                     raise RobotUnavailable(f"reset refused: {reply.err.payload.to_string()}")
@@ -80,6 +85,12 @@ class RobotClient:
                     self.obs_in.drain()  # the published copy of this reply, and older ones
                     return obs
             self.counters["reset_retries"] += 1
+            if time.monotonic() - asked < RETRY_S:
+                # zenoh ends a query at once while this session knows no robot's queryable
+                # (its declaration still on the way): wait, and keep the caller's loop alive
+                if idle is not None:
+                    idle()
+                time.sleep(RETRY_S)
         raise RobotUnavailable(f"robot {self.index}: no reply to reset within {timeout:.0f} s")
 
     def _query(self, payload: bytes, timeout: float, idle):

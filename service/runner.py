@@ -111,6 +111,7 @@ class JobRunner:
         self.events: list[dict] = []
         self.evals: list[dict] = []
         self.last_heartbeats: dict[str, dict] = {}
+        self._max_version = 0
 
     # -- processes ----------------------------------------------------------------------
     def event(self, what: str, **info) -> None:
@@ -290,12 +291,21 @@ class JobRunner:
             why = "step"
         elif not 0 <= m.index < self.spec.num_actors:
             why = "index"
-        elif m.row == "eval" and m.role == "actor" and EvalRow.check(m.values) is None:
-            why = "eval"
+        elif m.row == "eval" and m.role == "actor":
+            row = EvalRow.check(m.values)
+            if row is None or row.policy_version > self._published():
+                why = "eval"  # not an evaluation, or of a version the learner never sent
         if why is not None:
             self.metrics_counters["dropped"] += 1
             self.metrics_counters[f"dropped.metrics.{why}"] += 1
         return why is None
+
+    def _published(self) -> int:
+        """The newest weights version the job's learner says (in its heartbeats) it sent."""
+        self._note_heartbeats()
+        hb = self.last_heartbeats.get("learner/0", {})
+        self._max_version = max(self._max_version, int(hb.get("counters", {}).get("version", 0)))
+        return self._max_version
 
     def _drain_metrics(self, bar) -> None:
         for role, inbox in self.metrics_in.items():
@@ -377,7 +387,12 @@ class JobRunner:
             time.sleep(0.05)
         self.monitor.forget(name)
         self._spawn(name, self.cmds[name])
-        self._wait_alive(name)
+        try:
+            self._wait_alive(name)
+        except RuntimeError as e:  # killed again while starting: another restart, if any left
+            if self.restarts >= self.max_restarts:
+                raise
+            return self._restart(name, str(e))
         self._write_pids()
         self.event("restarted", process=name, problem=problem, restarts=self.restarts)
         self.on_update("restarted", process=name, restarts=self.restarts, problem=problem)

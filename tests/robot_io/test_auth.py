@@ -94,7 +94,7 @@ def test_a_declared_publishers_stream_keeps_flowing_to_wildcard_subscribers(job_
     """zenoh's publishers send only while they know of a subscriber: the rules must let the
     job's declarations (the recorder's ``hil/<job>/**``, the runner's heartbeat/**) reach
     every user, or a stream stops after its first message."""
-    endpoint, auth, session = job_router
+    _, _, session = job_router
     keys = Keys("secure")
     got: Counter = Counter()
     recorder = session("recorder")

@@ -34,6 +34,11 @@ def log_rows(tr, width: int) -> np.ndarray:
     return rows[np.lexsort(rows.T[::-1])]
 
 
+def restarted(runner) -> int:
+    """Restarts done (the new process up), not just begun."""
+    return sum(e["event"] == "restarted" for e in runner.events)
+
+
 def test_a_killed_learner_loses_no_recorded_transition(lift_demos, tmp_path):
     steps = 900
     spec = small_spec(lift_demos, steps, interventions="scripted", checkpoint_every=150,
@@ -45,7 +50,7 @@ def test_a_killed_learner_loses_no_recorded_transition(lift_demos, tmp_path):
         wait_for(lambda t=threshold: actor_sent(runner) >= t, 400, f"{threshold} transitions")
         time.sleep(rng.uniform(0.0, 1.0))
         os.kill(runner.procs["learner/0"].pid, signal.SIGKILL)
-        wait_for(lambda k=kills: runner.restarts >= k, 120, "the learner's restart")
+        wait_for(lambda k=kills: restarted(runner) >= k, 120, "the learner's restart")
     th.join(900)
     result = out["result"]
     assert result.ok, result.reason

@@ -23,9 +23,10 @@ from service.runner import JobRunner
 
 
 def small_spec(demos, steps: int, **kw) -> JobConfig:
+    kw.setdefault("checkpoint_every", 1_000_000)
     return JobConfig(
         task="lift", datasets=[str(demos)], steps=steps, publish_every=20, flush_every_s=0.5,
-        checkpoint_every=1_000_000, eval={"every": 0, "episodes": 1, "final_episodes": 2},
+        eval={"every": 0, "episodes": 1, "final_episodes": 2},
         actor={"batch_size": 16},
         learner={"hidden": (64, 64), "batch_size": 64, "pretrain_steps": 50,
                  "learning_starts": 32, "actor_warmup_steps": 64},
