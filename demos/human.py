@@ -36,16 +36,17 @@ from collections import Counter
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from robot_io.link import Inbox, Keys
 from robot_io.liveness import Presence
 from robot_io.messages import Metrics, Observation, TeleopCommand, encode
 from robot_io.safety import WORKSPACES
+from robot_io.strict import Config
 from robot_io.tasks import EVAL_EPISODE_BASE, TaskSpec, get_task
 
 
-class HumanConfig(BaseModel):
+class HumanConfig(Config):
     """The simulated human of a job with ``"interventions": "scripted"`` (``"human"``)."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)

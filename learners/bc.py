@@ -9,13 +9,14 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from learners.buffer import Batch
 from learners.networks import TanhGaussianActor
+from robot_io.strict import Config
 
 
-class BCConfig(BaseModel):
+class BCConfig(Config):
     """Behaviour cloning on the demos alone (``"learner": {"algo": "bc"}``): offline, so the
     job's ``steps`` count gradient steps. Each default names where it comes from."""
 

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
-    BaseModel,
     ConfigDict,
     Discriminator,
     Field,
@@ -29,6 +28,7 @@ from learners.bc import BCConfig
 from learners.sac import SACConfig
 from robot_io.cpus import PLACEMENTS
 from robot_io.safety import SafetyConfig
+from robot_io.strict import Config
 from robot_io.tasks import TASKS
 
 
@@ -46,7 +46,7 @@ LearnerConfig = Annotated[
 (:class:`SACConfig`) or ``bc`` (:class:`BCConfig`)."""
 
 
-class ActorConfig(BaseModel):
+class ActorConfig(Config):
     """How a job's actors drive their robots (``"actor"``); the task, budget, seed and
     evaluation schedule are the job's own."""
 
@@ -69,7 +69,7 @@ class ActorConfig(BaseModel):
     """The safety layer every command passes (policy, human, evaluation)."""
 
 
-class EvalConfig(BaseModel):
+class EvalConfig(Config):
     """Deterministic evaluations on fixed seeds disjoint from the training seeds."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
@@ -82,7 +82,7 @@ class EvalConfig(BaseModel):
     """Episodes of the final evaluation. 50, as the HIL-SERL paper's success rates."""
 
 
-class JobConfig(BaseModel):
+class JobConfig(Config):
     """One training job: its task, learner, data, budget, evaluation, humans and link."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
@@ -121,7 +121,7 @@ class JobConfig(BaseModel):
     camera_hz: float = Field(0.0, ge=0, le=10)
     """Camera frames/s from each robot, for the teleop page and the log (0: off; rendering
     costs tens of ms per frame on a CPU)."""
-    link: Literal["client", "peer"] = "peer"
+    link: Literal["client", "peer"] = "client"
     """``peer``: robots and actors open zenoh peer sessions and talk directly, one hop
     instead of two through the router, when it is on the same machine. ``client``:
     everything goes through the router."""

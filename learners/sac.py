@@ -13,16 +13,17 @@ from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 from torch import Tensor
 
 from learners import grads
 from learners.bc import bc_mse
 from learners.buffer import Batch
 from learners.networks import CriticEnsemble, TanhGaussianActor
+from robot_io.strict import Config
 
 
-class SACConfig(BaseModel):
+class SACConfig(Config):
     """SAC with demos (RLPD mixing, BC pre-training, a critic warm-up and a TD3+BC term):
     the learner of a job (``"learner": {"algo": "sac", ...}``). Each default names where it
     comes from; docs/BENCHMARKS.md has the measurements behind the local choices."""

@@ -15,8 +15,9 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
+from robot_io.strict import Config
 from robot_io.tasks import TaskSpec
 
 # Boxes (metres, robosuite world frame) that hold every expert trajectory with margin:
@@ -29,7 +30,7 @@ WORKSPACES: dict[str, tuple[tuple[float, float, float], tuple[float, float, floa
 }
 
 
-class SafetyConfig(BaseModel):
+class SafetyConfig(Config):
     """The safety layer of a job's actors (``"actor": {"safety": {...}}``)."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)

@@ -9,7 +9,10 @@ from contextlib import asynccontextmanager
 from typing import Annotated
 
 from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from service.errors import responses
 from service.guards import Guards
@@ -72,4 +75,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             responses=responses(401) if guarded else None,
         )  # fmt: skip
     app.include_router(teleop.router)  # page + WebSocket: bearer header or the job's ?token=
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Allow: every method of every route at this path
+            methods = set()
+            for route in app.routes:
+                if (
+                    getattr(route, "methods", None)
+                    and route.matches(request.scope)[0] != Match.NONE
+                ):
+                    methods |= route.methods
+            headers["Allow"] = ", ".join(sorted(methods - {"HEAD"}))
+        return JSONResponse({"detail": exc.detail}, exc.status_code, headers=headers)
+
     return app

@@ -18,10 +18,6 @@ import json
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-class BodyTooLarge(Exception):
-    pass
-
-
 def _headers(scope) -> dict[str, str]:
     return {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
 
@@ -75,24 +71,29 @@ class Guards:
         length = h.get("content-length", "")
         if length.isdigit() and int(length) > limit:
             return await self._refuse(scope, send, 413, f"request body over {limit} bytes")
-        received, started = 0, False
+        received, started, refused = 0, False, False
 
         async def counted_receive():
-            nonlocal received
+            # over the limit: the 413 goes out now, and the route sees the client leave
+            # (whatever it answers to that is dropped)
+            nonlocal received, refused
+            if refused:
+                return {"type": "http.disconnect"}
             msg = await receive()
             if msg["type"] == "http.request":
                 received += len(msg.get("body", b""))
                 if received > limit:
-                    raise BodyTooLarge
+                    refused = True
+                    if not started:
+                        await self._refuse(scope, send, 413, f"request body over {limit} bytes")
+                    return {"type": "http.disconnect"}
             return msg
 
         async def tracked_send(msg):
             nonlocal started
+            if refused:
+                return
             started = started or msg["type"] == "http.response.start"
             await send(msg)
 
-        try:
-            await self.app(scope, counted_receive, tracked_send)
-        except BodyTooLarge:
-            if not started:
-                await self._refuse(scope, send, 413, f"request body over {limit} bytes")
+        await self.app(scope, counted_receive, tracked_send)

@@ -173,7 +173,11 @@ def metrics(
     return {"job": job_id, "state": job.state, "rows": rows}
 
 
-@router.get("/{job_id}/events")
+@router.get(
+    "/{job_id}/events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}, "description": "Server-Sent Events"}},
+)
 async def events(job_id: str, request: Request) -> StreamingResponse:
     """Server-Sent Events: ``metrics`` rows as they are written, ``state`` on every change;
     the stream ends after the job finishes."""
@@ -200,17 +204,33 @@ async def events(job_id: str, request: Request) -> StreamingResponse:
 
 
 @router.get("/{job_id}/plot.png", response_class=FileResponse)
-def plot(job_id: str, request: Request) -> FileResponse:
+def plot(job_id: str, request: Request) -> Response:
     from learners.plots import plot_learning_curve
 
     job = _job(request, job_id)
     f = Path(job.run_dir) / "metrics.jsonl"
-    if not f.exists():
-        raise HTTPException(404, f"job {job_id} has no metrics yet")
     png = Path(job.run_dir) / "learning_curve.png"
+    if not f.exists():  # a job not started yet: a figure that says so
+        return Response(_empty_plot(f"job {job_id}: no metrics yet ({job.state})"),
+                        media_type="image/png")  # fmt: skip
     if not png.exists() or png.stat().st_mtime < f.stat().st_mtime:
         plot_learning_curve(f, png, title=f"job {job_id} ({job.spec['task']})")
     return FileResponse(png, media_type="image/png")
+
+
+def _empty_plot(text: str) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 2))
+    ax.axis("off")
+    ax.text(0.5, 0.5, text, ha="center", va="center")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def _tar(path: Path) -> StreamingResponse:

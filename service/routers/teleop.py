@@ -32,8 +32,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from robot_io.link import Keys, decode_counted
 from robot_io.messages import Observation, TeleopCommand, encode
 from robot_io.tasks import get_task
+from service.errors import COMMON, responses
 
-router = APIRouter(prefix="/v1/jobs", tags=["teleop"])
+router = APIRouter(prefix="/v1/jobs", tags=["teleop"], responses=responses(401, *COMMON))
 PAGE = Path(__file__).resolve().parent.parent / "static" / "teleop.html"
 OBS_HZ = 15.0
 
@@ -74,7 +75,10 @@ def _token_ok(conn, job, token: str | None) -> bool:
     return token is not None and secrets.compare_digest(token, teleop_token(job.run_dir))
 
 
-@router.get("/{job_id}/teleop", response_class=HTMLResponse)
+@router.get(
+    "/{job_id}/teleop",
+    responses={200: {"content": {"text/html": {}}, "description": "The page"}},
+)
 def teleop_page(
     job_id: str, request: Request, robot: int = Query(0, ge=0), token: str | None = None
 ) -> HTMLResponse:

@@ -72,3 +72,16 @@ def test_every_nested_object_of_the_schema_lists_its_properties():
         for name, prop in obj["properties"].items():
             assert prop.get("type") != "object" or prop.get("properties"), name
             assert "description" in prop, (obj.get("title"), name)
+
+
+def test_a_boolean_for_a_number_is_refused_naming_the_field():
+    import pytest
+    from pydantic import ValidationError
+
+    from learners.config import JobConfig
+
+    for doc, field in (({"actor": {"safety": {"pos_scale": True}}}, "pos_scale"),
+                       ({"learner": {"hidden": [True, 3]}}, "hidden"), ({"steps": False}, "steps")):  # fmt: skip
+        with pytest.raises(ValidationError, match=field):
+            JobConfig.model_validate(doc)
+    assert JobConfig.model_validate({"learner": {"hidden": [64, 64]}}).learner.hidden == (64, 64)

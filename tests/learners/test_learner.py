@@ -137,7 +137,7 @@ def test_the_best_evaluated_version_is_exported_as_policy_best(link, lift_demos,
     wait(lambda: pub.matching_status.matching)
     rows = [(2, 0.6, 40.0), (3, 0.4, 30.0), (99, 1.0, 20.0), (1, 0.6, 45.0)]
     for seq, (version, rate, length) in enumerate(rows, 1):
-        values = {"success_rate": rate, "mean_length": length, "episodes": 10}
+        values = {"success_rate": rate, "mean_return": rate, "mean_length": length, "episodes": 10}
         msg = Metrics(seq=seq, role="actor", row="eval", step=100 * seq,
                       values={**values, "policy_version": version})  # fmt: skip
         pub.put(encode(msg))

@@ -164,7 +164,7 @@ def test_a_job_runs_to_success_and_another_is_cancelled(service, lift_demos):
 
 
 def test_a_killed_actor_is_restarted_and_the_job_finishes(service, lift_demos):
-    import json
+    from service.roles import read_pids
 
     with service.client() as c:
         ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
@@ -174,7 +174,7 @@ def test_a_killed_actor_is_restarted_and_the_job_finishes(service, lift_demos):
         while c.get(f"/v1/jobs/{job['id']}").json()["env_steps"] == 0:
             assert time.monotonic() - t0 < 120
             time.sleep(0.2)
-        pids = json.loads((service.data_dir / "jobs" / job["id"] / "pids.json").read_text())
+        pids = read_pids(service.data_dir / "jobs" / job["id"])
         os.kill(pids["actor/0"], signal.SIGKILL)
         done = wait_job(c, job["id"], {"succeeded", "failed"})
         assert done["state"] == "succeeded", done

@@ -16,6 +16,7 @@ import pytest
 from tests.service.test_api import Service
 
 ST = str(Path(sys.executable).parent / "st")
+CONFIG = Path(__file__).with_name("schemathesis.toml")
 
 
 @pytest.mark.parametrize("token", [None, "fuzz-token"])
@@ -27,7 +28,7 @@ def test_schemathesis_finds_no_failure(tmp_path, token):
     finally:
         os.environ.pop("HILSERVE_START_JOBS")
     try:
-        cmd = [ST, "run", "--checks", "all", "--max-examples", "25", "--seed", "1",
+        cmd = [ST, "--config-file", str(CONFIG), "run", "--checks", "all", "--max-examples", "25", "--seed", "1",
                "--no-color", f"{svc.url}/openapi.json"]  # fmt: skip
         if token:
             cmd += ["--header", f"Authorization: Bearer {token}"]
