@@ -122,9 +122,10 @@ class JobConfig(Config):
     """Camera frames/s from each robot, for the teleop page and the log (0: off; rendering
     costs tens of ms per frame on a CPU)."""
     link: Literal["client", "peer"] = "client"
-    """``peer``: robots and actors open zenoh peer sessions and talk directly, one hop
-    instead of two through the router, when it is on the same machine. ``client``:
-    everything goes through the router."""
+    """``client``: every message goes through the job's router and its access rules.
+    ``peer``: robots and actors on the router's machine open zenoh peer sessions and talk
+    directly, one hop instead of two, with authentication but not the router's rules
+    between them (docs/architecture.md, security)."""
     publish_every: int = Field(50, ge=1, le=1_000_000)
     """Learner updates between published weights (also whenever it runs out of data)."""
     checkpoint_every: int = Field(10_000, ge=100, le=10_000_000)

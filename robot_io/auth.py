@@ -9,8 +9,8 @@ denied. A robot's and an actor's peer sessions, which talk directly on this mach
 dictionary too, so only the job's users reach them. The rules are enforced at the router
 only: given to the peers as well, in a probe (2026-12-17, zenoh 1.10) they blocked the
 actor's allowed commands to its robot while letting a forbidden put through, so between a
-job's own peers they do not hold. ``link: "client"`` sends every message through the
-router and its rules. The job's processes on this
+job's own peers they do not hold. ``link: "client"`` (the default) sends every message
+through the router and its rules. The job's processes on this
 machine read their credentials from ``RUN_DIR/credentials/<user>.json`` (0600); a robot on
 another machine gets its user and password from the service
 (``GET /v1/jobs/{id}/credentials``, ``hilserve jobs credentials``) and connects as a client.
