@@ -1,0 +1,265 @@
+"""The typed configurations of the on-policy family, one per variant, each with its ``algo``.
+
+Every field is documented where it is declared, with the origin of its default: CleanRL's
+``ppo.py``, stable-baselines3 (SB3), rl-baselines3-zoo, Sutton & Barto 2018 (S&B), the
+papers, or the policy-gradient guide of issue #27 ("clip 0.1-0.2, GAE lambda 0.9-0.98, 3-10
+epochs, value coefficient 0.5, entropy bonus with decay, gradient clip 0.5-1.0, critic
+learning rate >= the actor's"). Where no source fixes a value, the doc says so. Per-task
+settings (rl-baselines3-zoo's) are the benchmark's, not these defaults.
+
+Each model can join :class:`learners.config.JobConfig`'s ``learner`` union by its ``algo``
+tag; :data:`ONPOLICY_CONFIGS` lists them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """How a variant collects and consumes data: ``n_steps`` steps of ``n_envs`` envs per
+    update, or (``n_steps`` None) whole ``episodes`` of one env; then ``epochs`` passes of
+    ``minibatches`` minibatches over it."""
+
+    n_envs: int = 1
+    n_steps: int | None = 1
+    episodes: int | None = None
+    epochs: int = 1
+    minibatches: int = 1
+
+
+class OnPolicyConfig(BaseModel):
+    """What every on-policy variant shares: the networks, the optimizer and the loss weights."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    hidden: tuple[Annotated[int, Field(ge=1, le=4096)], ...] = (64, 64)
+    """Hidden sizes of the policy, and of the critic (a separate network). SB3's MlpPolicy
+    and CleanRL's ppo.py for PPO and A2C: 64x64. The study's LunarLander A2C actor had one
+    hidden layer of 64 (836 parameters). Empty: linear in the observation (the textbook
+setting of S&B's chapter 13)."""
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Torso activation. Tanh in SB3's MlpPolicy and CleanRL's ppo.py."""
+    ortho_init: bool = True
+    """Orthogonal init, gain sqrt(2) in the torso, 0.01 on the policy output, 1 on the value
+    output (SB3's ``ortho_init``, CleanRL's ``layer_init``)."""
+    gamma: float = Field(0.99, gt=0, le=1)
+    """Discount. SB3, CleanRL."""
+    actor_lr: float = Field(1e-3, ge=0, le=1)
+    """Policy learning rate. 1e-3: torch's Adam default; no source fixes it for this variant,
+    the benchmark sets it per task."""
+    critic_lr: float = Field(1e-3, ge=0, le=1)
+    """Critic learning rate, >= the actor's (the guide: a critic that lags gives the actor
+    stale advantages)."""
+    anneal_lr: bool = False
+    """Anneal both learning rates linearly to 0 over the run (CleanRL's ``anneal_lr``)."""
+    optimizer: Literal["adam", "rmsprop", "sgd"] = "adam"
+    """Optimizer of policy and critic (one optimizer, a parameter group each, so the global
+    gradient clip sees both). Adam with eps 1e-5 (SB3, CleanRL); RMSprop with alpha 0.99 and
+    eps 1e-5 (SB3's A2C); SGD (the textbook updates of S&B)."""
+    ent_coef: float = Field(0.0, ge=0, le=10)
+    """Entropy bonus coefficient at the start of the run. 0 in SB3's PPO and A2C."""
+    ent_coef_final: float | None = Field(None, ge=0, le=10)
+    """Entropy coefficient at the end of the run, reached linearly (the guide's "entropy bonus
+    with decay"). None: constant."""
+    vf_coef: float = Field(0.5, ge=0, le=100)
+    """Weight of the critic's loss (mean squared error, as SB3's). SB3, CleanRL, the guide."""
+    max_grad_norm: float | None = Field(0.5, gt=0)
+    """Global gradient-norm clip over policy and critic. 0.5 in SB3 and CleanRL (the guide:
+    0.5-1.0). None: no clipping."""
+    normalize_advantage: bool = False
+    """Standardise the advantages of each minibatch (mean 0, std 1). Skipped for a minibatch
+    of one."""
+
+    def schedule(self) -> Schedule:
+        return Schedule()
+
+
+class PPOConfig(OnPolicyConfig):
+    """PPO (Schulman et al. 2017): clipped surrogate on GAE advantages, ``epochs`` passes of
+    ``minibatches`` minibatches over each rollout of vectorised envs (``"algo": "ppo"``).
+    Defaults are CleanRL's ppo.py (tuned on CartPole-v1) unless said otherwise."""
+
+    algo: Literal["ppo"] = "ppo"
+    """Proximal Policy Optimization with the clipped objective."""
+    n_envs: int = Field(4, ge=1, le=1024)
+    """Parallel envs (gymnasium's SyncVectorEnv). CleanRL: 4."""
+    n_steps: int = Field(128, ge=1, le=100_000)
+    """Steps per env in each rollout. CleanRL: 128 (SB3: 2048)."""
+    epochs: int = Field(4, ge=1, le=100)
+    """Passes over each rollout. CleanRL: 4 (SB3: 10; the guide: 3-10)."""
+    minibatches: int = Field(4, ge=1, le=4096)
+    """Minibatches per pass (of n_envs x n_steps / minibatches steps). CleanRL: 4."""
+    clip_range: float = Field(0.2, gt=0, le=1)
+    """Surrogate clip epsilon. SB3, CleanRL, the PPO paper (the guide: 0.1-0.2)."""
+    clip_range_vf: float | None = Field(None, gt=0)
+    """Clip the new value within this distance of the rollout's. None: no value clipping
+    (SB3; CleanRL clips with the surrogate's epsilon, which Andrychowicz et al. 2021 found
+    no better or worse)."""
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    """GAE lambda. SB3, CleanRL (the guide: 0.9-0.98)."""
+    target_kl: float | None = Field(None, gt=0)
+    """Stop the update's passes once a minibatch's approximate KL to the rollout's policy
+    exceeds 1.5 x this (SB3's early stop). None: never (SB3, CleanRL); 0.01-0.05 are
+    typical where it is used."""
+    actor_lr: float = Field(2.5e-4, ge=0, le=1)
+    """Policy learning rate. CleanRL: 2.5e-4 (SB3: 3e-4)."""
+    critic_lr: float = Field(2.5e-4, ge=0, le=1)
+    """Critic learning rate: the actor's (CleanRL and SB3 use one rate; the guide: >=)."""
+    anneal_lr: bool = True
+    """Anneal the learning rates linearly to 0. CleanRL: on."""
+    ent_coef: float = Field(0.01, ge=0, le=10)
+    """Entropy bonus at the start. CleanRL: 0.01 (SB3: 0)."""
+    ent_coef_final: float | None = Field(0.0, ge=0, le=10)
+    """Entropy bonus at the end: decayed linearly to 0 (the guide's decay; CleanRL keeps it
+    constant)."""
+    normalize_advantage: bool = True
+    """Per-minibatch advantage standardisation. SB3, CleanRL: on."""
+
+    def schedule(self) -> Schedule:
+        return Schedule(self.n_envs, self.n_steps, None, self.epochs, self.minibatches)
+
+
+class A2CConfig(OnPolicyConfig):
+    """A2C (Mnih et al. 2016, synchronous): one gradient step per short rollout of vectorised
+    envs, on n-step or GAE advantages (``"algo": "a2c"``). Defaults are SB3's A2C."""
+
+    algo: Literal["a2c"] = "a2c"
+    """Advantage actor-critic."""
+    n_envs: int = Field(8, ge=1, le=1024)
+    """Parallel envs. rl-baselines3-zoo's CartPole-v1 and LunarLander A2C: 8."""
+    n_steps: int = Field(5, ge=1, le=100_000)
+    """Steps per env in each rollout. SB3: 5 (A3C's t_max)."""
+    advantage: Literal["gae", "nstep"] = "gae"
+    """``gae``: GAE(``gae_lambda``); with lambda 1 that is each step's return bootstrapped at
+    the rollout's end (A3C's and SB3's). ``nstep``: fixed ``n_step``-step targets."""
+    gae_lambda: float = Field(1.0, ge=0, le=1)
+    """GAE lambda. SB3's A2C: 1.0."""
+    n_step: int = Field(5, ge=1, le=100_000)
+    """n of the ``nstep`` targets (cut at the rollout's end, so n >= n_steps is lambda 1)."""
+    optimizer: Literal["adam", "rmsprop", "sgd"] = "rmsprop"
+    """SB3's A2C: RMSprop (alpha 0.99, eps 1e-5)."""
+    actor_lr: float = Field(7e-4, ge=0, le=1)
+    """SB3's A2C: 7e-4 (one rate for both)."""
+    critic_lr: float = Field(7e-4, ge=0, le=1)
+    """SB3's A2C: 7e-4."""
+
+    def schedule(self) -> Schedule:
+        return Schedule(self.n_envs, self.n_steps, None, 1, 1)
+
+
+class REINFORCEConfig(OnPolicyConfig):
+    """REINFORCE (Williams 1992): Monte Carlo policy gradient on whole episodes of one env
+    (``"algo": "reinforce"``), weighted by the total or the future return, less a baseline."""
+
+    algo: Literal["reinforce"] = "reinforce"
+    """Monte Carlo policy gradient."""
+    returns: Literal["total", "future"] = "future"
+    """``total``: every step weighted by its episode's return G_0 (Williams 1992);
+    ``future``: by the reward-to-go G_t (S&B section 13.3), less variance, same expectation."""
+    baseline: Literal["value", "running_mean", "none"] = "value"
+    """What is subtracted from the return: a learned V(s) fitted to the reward-to-go (S&B
+    section 13.4, "REINFORCE with baseline"); a running mean of the returns (Williams 1992's
+    reinforcement baseline); nothing."""
+    baseline_decay: float = Field(0.9, ge=0, lt=1)
+    """Running-mean baseline: b <- decay * b + (1 - decay) * mean(returns) after each update.
+    No source fixes it."""
+    episodes: int = Field(1, ge=1, le=1000)
+    """Episodes per update. S&B: 1."""
+    normalize_advantage: bool = True
+    """Standardise the weights of each update (pytorch/examples' reinforce.py standardises
+    the returns)."""
+
+    def schedule(self) -> Schedule:
+        return Schedule(1, None, self.episodes, 1, 1)
+
+
+class QACConfig(OnPolicyConfig):
+    """Q actor-critic (``"algo": "qac"``, discrete actions): the actor follows a learned
+    Q(s, a), the critic learns by expected SARSA, r + gamma * sum_a' pi(a'|s') Q(s', a').
+    The study's per-step form updates after every step, its per-episode form once per
+    episode; both optionally normalised and with a baseline."""
+
+    algo: Literal["qac"] = "qac"
+    """Q actor-critic (S&B section 13.5 with a Q critic; Konda & Tsitsiklis 2000)."""
+    form: Literal["step", "episode"] = "episode"
+    """``step``: an update after every env step; ``episode``: one per episode."""
+    baseline: bool = True
+    """Weight the log-probs by Q(s,a) - V(s), V(s) = sum_a pi(a|s) Q(s,a) (the advantage);
+    off, by Q(s,a) itself (the study's plain form)."""
+    normalize_advantage: bool = True
+    """Standardise the weights of each update (the study's "normalised" per-episode form;
+    the per-step form's batch of one is left as it is)."""
+    episodes: int = Field(1, ge=1, le=1000)
+    """Episodes per update of the per-episode form."""
+
+    def schedule(self) -> Schedule:
+        if self.form == "step":
+            return Schedule()
+        return Schedule(1, None, self.episodes, 1, 1)
+
+
+class TDLambdaACConfig(OnPolicyConfig):
+    """Actor-critic with eligibility traces (S&B section 13.6, "Actor-Critic with Eligibility
+    Traces (episodic)"), ``"algo": "td_lambda_ac"``: after every env step,
+    z_w <- gamma lam_w z_w + grad V(s), z_th <- gamma lam_th z_th + I grad log pi(a|s),
+    w <- w + a_w delta z_w, th <- th + a_th delta z_th, with the TD error delta."""
+
+    algo: Literal["td_lambda_ac"] = "td_lambda_ac"
+    """Online TD(lambda) actor-critic with accumulating traces."""
+    lam_critic: float = Field(0.9, ge=0, le=1)
+    """The critic's trace decay lambda^w. No source fixes it; 0.9 sits in the guide's GAE
+    range."""
+    lam_actor: float = Field(0.9, ge=0, le=1)
+    """The actor's trace decay lambda^theta, as the critic's."""
+    discount_actor: bool = False
+    """Weight the actor's t-th step by I = gamma^t, as S&B's box does. Off: as most
+    implementations (Thomas 2014: biased, but the late steps of long episodes still learn)."""
+    max_grad_norm: float | None = Field(None, gt=0)
+    """Clip the traced update. None: none (S&B)."""
+
+    def schedule(self) -> Schedule:
+        return Schedule()
+
+
+class KondaACConfig(OnPolicyConfig):
+    """The Konda-Tsitsiklis actor-critic (Konda & Tsitsiklis 2000), ``"algo": "konda_ac"``:
+    the critic Q(s, a) = V(s) + w . phi(s, a) is linear in the compatible features
+    phi = grad_theta log pi(a|s) (Sutton et al. 2000), learnt by TD(lambda); the actor steps
+    along (w . phi) phi. phi has zero mean under pi, so w . phi is an advantage and
+    E_pi Q(s', .) = V(s'), the expected-SARSA bootstrap."""
+
+    algo: Literal["konda_ac"] = "konda_ac"
+    """Actor-critic with a compatible (linear in grad log pi) critic."""
+    lam: float = Field(1.0, ge=0, le=1)
+    """Trace decay of the critic's TD(lambda). The study's variant is "kondaTD(1)"; Konda and
+    Tsitsiklis show the critic's bias vanishes as lambda -> 1."""
+    advantage_lr: float = Field(1e-3, ge=0, le=1)
+    """Learning rate of w (the compatible part of the critic); no source fixes it."""
+    max_grad_norm: float | None = Field(None, gt=0)
+    """Clip the traced update. None: none (Konda & Tsitsiklis)."""
+
+    def schedule(self) -> Schedule:
+        return Schedule()
+
+
+ONPOLICY_CONFIGS = (
+    PPOConfig,
+    A2CConfig,
+    REINFORCEConfig,
+    QACConfig,
+    TDLambdaACConfig,
+    KondaACConfig,
+)
+"""The on-policy learners' configs, for :class:`learners.config.JobConfig`'s union."""
+
+ONPOLICY_ALGOS = tuple(c.model_fields["algo"].default for c in ONPOLICY_CONFIGS)
+"""Their ``algo`` tags: ppo, a2c, reinforce, qac, td_lambda_ac, konda_ac."""
+
+OnPolicyLearner = (
+    PPOConfig | A2CConfig | REINFORCEConfig | QACConfig | TDLambdaACConfig | KondaACConfig
+)
