@@ -61,7 +61,10 @@ def value_loss(pred: Tensor, target: Tensor, old: Tensor, clip_range: float | No
 
 def normalize(adv: Tensor) -> Tensor:
     """Mean 0, std 1 (left as it is for fewer than two elements)."""
-    return adv if adv.numel() < 2 else (adv - adv.mean()) / (adv.std() + 1e-8)
+    if adv.numel() < 2:
+        return adv
+    std, mean = torch.std_mean(adv)
+    return (adv - mean) / (std + 1e-8)
 
 
 class Minibatch(NamedTuple):
@@ -231,7 +234,7 @@ class OnPolicy:
             None if ret is None else torch.from_numpy(np.asarray(ret, np.float32)).reshape(n),
         )
         size = -(-n // sched.minibatches)
-        sums: dict[str, Tensor] = {}
+        terms_of: dict[str, list[Tensor]] = {}
         steps, stopped = 0, False
         target_kl = self.target_kl
         for _ in range(sched.epochs):
@@ -244,7 +247,7 @@ class OnPolicy:
                     mb = Minibatch(*(None if x is None else x[idx] for x in flat))
                 terms = self.minibatch_step(mb)
                 for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v.detach()
+                    terms_of.setdefault(k, []).append(v.detach())
                 steps += 1
                 if target_kl is not None and float(terms["approx_kl"]) > 1.5 * target_kl:
                     stopped = True
@@ -252,8 +255,7 @@ class OnPolicy:
             if stopped:
                 break
         self.num_updates += 1
-        stats = {k: float(v) / steps for k, v in sums.items()}
-        stats.pop("approx_kl", None)
+        stats = {k: float(torch.stack(v).mean()) for k, v in terms_of.items() if k != "approx_kl"}
         stats["approx_kl"] = self.kl_to(flat)
         stats["explained_variance"] = (  # of the value targets by the rollout's values
             float("nan") if ret is None else R.explained_variance(batch.values.numpy(), ret)

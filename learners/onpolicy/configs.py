@@ -170,9 +170,11 @@ class REINFORCEConfig(OnPolicyConfig):
     No source fixes it."""
     episodes: int = Field(1, ge=1, le=1000)
     """Episodes per update. S&B: 1."""
-    normalize_advantage: bool = True
-    """Standardise the weights of each update (pytorch/examples' reinforce.py standardises
-    the returns)."""
+    normalize_advantage: bool = False
+    """Standardise the weights of each update. Off: standardising subtracts the update's mean
+    return, a baseline of its own that hides the ``baseline`` options (measured here: future
+    return with and without the running mean gave the same run). pytorch/examples'
+    reinforce.py standardises."""
 
     def schedule(self) -> Schedule:
         return Schedule(1, None, self.episodes, 1, 1)
@@ -196,6 +198,11 @@ class QACConfig(OnPolicyConfig):
     the per-step form's batch of one is left as it is)."""
     episodes: int = Field(1, ge=1, le=1000)
     """Episodes per update of the per-episode form."""
+    critic_lr: float = Field(1e-2, ge=0, le=1)
+    """Critic learning rate, 10x the actor's. Measured here (CartPole-v1, seed 0, the
+    per-episode form with baseline): with 1e-3 the actor followed the barely trained critic's
+    preference for one action and collapsed onto it (greedy return 9 at 20k env steps);
+    with 1e-2, 380."""
 
     def schedule(self) -> Schedule:
         if self.form == "step":
@@ -221,6 +228,11 @@ class TDLambdaACConfig(OnPolicyConfig):
     implementations (Thomas 2014: biased, but the late steps of long episodes still learn)."""
     max_grad_norm: float | None = Field(None, gt=0)
     """Clip the traced update. None: none (S&B)."""
+    actor_lr: float = Field(1e-4, ge=0, le=1)
+    """Policy learning rate. Measured here (CartPole-v1, seed 0, Adam): 1e-3 gave greedy
+    return 52 at 5k env steps, 1e-4 gave 345 (404 at 10k)."""
+    critic_lr: float = Field(1e-3, ge=0, le=1)
+    """Critic learning rate, 10x the actor's (S&B's examples step the critic faster)."""
 
     def schedule(self) -> Schedule:
         return Schedule()
@@ -242,6 +254,11 @@ class KondaACConfig(OnPolicyConfig):
     """Learning rate of w (the compatible part of the critic); no source fixes it."""
     max_grad_norm: float | None = Field(None, gt=0)
     """Clip the traced update. None: none (Konda & Tsitsiklis)."""
+    actor_lr: float = Field(1e-4, ge=0, le=1)
+    """Policy learning rate. Measured here (CartPole-v1, seed 0): 1e-3 gave greedy return 28
+    at 5k env steps, 1e-4 gave 123 (218 at 10k and 15k)."""
+    critic_lr: float = Field(1e-3, ge=0, le=1)
+    """Learning rate of V, 10x the actor's, as for TD(lambda)."""
 
     def schedule(self) -> Schedule:
         return Schedule()
