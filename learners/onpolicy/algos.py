@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from learners.onpolicy import grads
 from learners.onpolicy import returns as R
 from learners.onpolicy.configs import (
     A2CConfig,
@@ -125,6 +126,7 @@ class OnPolicy:
             g["initial_lr"] = g["lr"]
         self.opt = make_optimizer(cfg.optimizer, groups)
         self.params = [p for g in groups for p in g["params"]]
+        self.explicit_grads = grads.supported(self)
         self.progress = 0.0
         self.num_updates = 0
 
@@ -211,10 +213,17 @@ class OnPolicy:
                 "approx_kl": kl, "clip_fraction": frac}  # fmt: skip
 
     def minibatch_step(self, mb: Minibatch) -> dict[str, Tensor]:
-        """Loss, backward, global gradient-norm clip, optimizer step; the loss terms out."""
-        terms = self.losses(mb)
-        self.opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
+        """Loss, backward (or the hand-written gradients), global gradient-norm clip,
+        optimizer step; the loss terms out."""
+        if self.explicit_grads:
+            adv = normalize(mb.advantages) if self.cfg.normalize_advantage else mb.advantages
+            terms, gs = grads.minibatch_grads(self, mb, adv)
+            for p, g in zip(self.params, gs, strict=True):
+                p.grad = g
+        else:
+            terms = self.losses(mb)
+            self.opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
         terms["grad_norm"] = clip_or_measure(self.params, self.cfg.max_grad_norm)
         self.opt.step()
         return terms

@@ -75,6 +75,11 @@ setting of S&B's chapter 13)."""
     """Standardise the advantages of each minibatch (mean 0, std 1). Skipped for a minibatch
     of one."""
 
+    explicit_grads: bool = True
+    """Differentiate the minibatch loss by hand (:mod:`learners.onpolicy.grads`: the same
+    loss, without autograd's graph; tested against autograd) where the variant's networks
+    allow (a categorical policy and a V(s) critic). False: autograd."""
+
     def schedule(self) -> Schedule:
         return Schedule()
 

@@ -109,3 +109,21 @@ def test_learning_rate_anneals_and_entropy_coefficient_decays_with_progress():
     ppo.set_progress(0.75)
     assert [g["lr"] for g in ppo.opt.param_groups] == pytest.approx([2.5e-4, 5e-4])
     assert ppo.ent_coef == pytest.approx(0.005)
+
+
+def test_a_continuous_ppo_update_learns_from_pre_squash_actions():
+    from learners.onpolicy.rollout import RolloutBuffer
+
+    torch.manual_seed(0)
+    ppo = PPO(PPOConfig(epochs=2, minibatches=2), 3, 2, discrete=False, low=-2.0, high=2.0)
+    assert not ppo.explicit_grads
+    buf = RolloutBuffer(8, 2, obs_dim=3, action_dim=2)
+    for _ in range(8):
+        obs = torch.randn(2, 3)
+        a, logp, v = ppo.act(obs)
+        assert (abs(ppo.policy.to_env(a)) <= 2.0).all()
+        buf.add(obs.numpy(), a.numpy(), logp.numpy(), v.numpy(), torch.randn(2).numpy(),
+                [False, False], [False, False])  # fmt: skip
+    stats = ppo.update(buf.batch(torch.zeros(2).numpy()))
+    assert stats["approx_kl"] > 0 and stats["grad_norm"] > 0
+    assert all(v == v for v in stats.values())  # no NaN
