@@ -129,8 +129,10 @@ def summarise(results: list[dict], envs: list[str], names: list[str]) -> str:
 
     out = []
     for env in envs:
-        solved = gym_task(env).solved
-        out += [f"\n### {env} (solved: {solved:g})\n",
+        task = gym_task(env)
+        solved = task.solved
+        target = f"; the issue's target {task.target:g}" if task.target else ""
+        out += [f"\n### {env} (solved: {solved:g}{target})\n",
                 "| method | seeds | greedy return | sampled return | greedy per seed | "
                 "episodes | env steps | first eval >= solved | env steps/s | wall-clock |",
                 "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -166,7 +168,7 @@ def plot(results: list[dict], envs: list[str], names: list[str], path: Path) -> 
 
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), dpi=110, squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
-        for name in names:
+        for i, name in enumerate(names):
             runs = [r["evals"] for r in results if r["env"] == env and r["name"] == name]
             runs = [r for r in runs if r]
             if not runs:
@@ -174,8 +176,10 @@ def plot(results: list[dict], envs: list[str], names: list[str], path: Path) -> 
             k = min(len(r) for r in runs)
             steps = [statistics.median(r[i]["step"] for r in runs) for i in range(k)]
             grid = np.array([[e["greedy_mean"] for e in r[:k]] for r in runs])
-            ax.plot(steps, np.median(grid, 0), marker="o", ms=2, label=f"{name} (n={len(runs)})")
-            ax.fill_between(steps, grid.min(0), grid.max(0), alpha=0.15)
+            color, ls = plt.cm.tab20(i % 20), "--" if name.startswith("sb3") else "-"
+            ax.plot(steps, np.median(grid, 0), ls=ls, color=color, marker="o", ms=2,
+                    label=f"{name} (n={len(runs)})")  # fmt: skip
+            ax.fill_between(steps, grid.min(0), grid.max(0), color=color, alpha=0.15)
         ax.axhline(gym_task(env).solved, color="grey", lw=0.8, ls="--")
         ax.set_title(f"{env}: greedy evaluation return")
         ax.set_xlabel("env steps")
