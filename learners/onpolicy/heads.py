@@ -55,7 +55,28 @@ def mlp(
     return nn.Sequential(*layers)
 
 
-class CategoricalHead(nn.Module):
+class PolicyHead(nn.Module):
+    """What both policy heads share: acting on numpy observations through ``greedy``,
+    ``sample`` and ``to_env``, and the config fields every head has."""
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True) -> np.ndarray:
+        """Numpy observations ``(B, obs_dim)`` (or one, ``(obs_dim,)``) in, env actions out."""
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        a = self.greedy(x) if deterministic else self.sample(x)[0]
+        return self.to_env(a)
+
+    def _config(self, kind: str) -> dict:
+        return {
+            "kind": kind,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "hidden": list(self.hidden),
+            "activation": self.activation,
+        }
+
+
+class CategoricalHead(PolicyHead):
     """pi(a|s) = softmax(logits(s)) over ``n_actions`` discrete actions.
 
     Args:
@@ -104,24 +125,11 @@ class CategoricalHead(nn.Module):
     def to_env(self, actions: Tensor) -> np.ndarray:
         return actions.numpy()
 
-    @torch.no_grad()
-    def act(self, obs, deterministic: bool = True) -> np.ndarray:
-        """Numpy observations ``(B, obs_dim)`` (or one, ``(obs_dim,)``) in, env actions out."""
-        x = torch.as_tensor(obs, dtype=torch.float32)
-        a = self.greedy(x) if deterministic else self.sample(x)[0]
-        return self.to_env(a)
-
     def config(self) -> dict:
-        return {
-            "kind": "categorical",
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "hidden": list(self.hidden),
-            "activation": self.activation,
-        }
+        return self._config("categorical")
 
 
-class TanhGaussianHead(nn.Module):
+class TanhGaussianHead(PolicyHead):
     """a = tanh(u), u ~ N(mu(s), exp(log_std)), scaled onto ``[low, high]``.
 
     The log std is one learned vector, not a function of the state (SB3's and CleanRL's PPO;
@@ -195,19 +203,9 @@ class TanhGaussianHead(nn.Module):
         a = self.low + 0.5 * (torch.tanh(actions) + 1.0) * (self.high - self.low)
         return torch.maximum(torch.minimum(a, self.high), self.low).numpy()
 
-    @torch.no_grad()
-    def act(self, obs, deterministic: bool = True) -> np.ndarray:
-        x = torch.as_tensor(obs, dtype=torch.float32)
-        u = self.greedy(x) if deterministic else self.sample(x)[0]
-        return self.to_env(u)
-
     def config(self) -> dict:
         return {
-            "kind": "tanh_gaussian_ppo",
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "hidden": list(self.hidden),
-            "activation": self.activation,
+            **self._config("tanh_gaussian_ppo"),
             "low": self.low.tolist(),
             "high": self.high.tolist(),
         }
