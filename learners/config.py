@@ -117,7 +117,7 @@ class JobConfig(Config):
     (SAC and BC act in a box; the discrete gymnasium tasks are the on-policy trainer's)."""
     learner: LearnerConfig = Field(default_factory=SACConfig)
     """The learning algorithm and its settings, chosen by ``algo``."""
-    datasets: list[str] = Field(default_factory=list, max_length=64)
+    datasets: list[str] = Field(default_factory=list, max_length=64, validate_default=True)
     """Demonstrations for the offline buffer: dataset ids on the service (``POST
     /v1/datasets`` first), dataset directories for ``hilserve run`` and ``train``."""
     warm_start: list[str] = Field(default_factory=list, max_length=64)
@@ -213,8 +213,14 @@ class JobConfig(Config):
         if info.field_name == "pacing" and v == "realtime" and lc.rollout_wait == "step":
             raise ValueError("a realtime arm keeps moving while its actor waits for the next "
                              "version: set learner.rollout_wait to episode")  # fmt: skip
-        if info.field_name in ("datasets", "warm_start") and v:
-            raise ValueError(f"{algo} learns from its own rollouts only (no demos, no warm start)")
+        if info.field_name == "warm_start" and v:
+            raise ValueError(f"{algo} learns from its own rollouts only (no warm start)")
+        if info.field_name == "datasets" and bool(v) != bool(lc.bc_init_steps):
+            raise ValueError(
+                f"{algo} uses demos only to start from behaviour cloning: set "
+                "learner.bc_init_steps with datasets" if v else
+                "learner.bc_init_steps needs demos to clone: add datasets"
+            )  # fmt: skip
         return v
 
     @field_validator("local_robots")

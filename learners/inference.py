@@ -109,13 +109,14 @@ class NumpyGaussianHead:
         self.action_dim = head.action_dim
         self.rng = rng if rng is not None else np.random.default_rng()
         self.log_std, self.low, self.high = (_view(t) for t in (head.log_std, head.low, head.high))
+        self.loc, self.scale = _view(head.obs_norm.loc), _view(head.obs_norm.scale)
         self.layers = [
             (_view(m.weight), _view(m.bias)) if isinstance(m, nn.Linear) else type(m).__name__
             for m in head.net
         ]
 
     def mean(self, obs) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32)
+        x = (np.asarray(obs, dtype=np.float32) - self.loc) / self.scale
         for layer in self.layers:
             if not isinstance(layer, str):
                 x = layer[0] @ x + layer[1]

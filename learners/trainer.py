@@ -168,7 +168,10 @@ def _onpolicy_loop(core: OnPolicyCore, eval_env, log, t0: float, progress: bool)
     as a transition, as the actors' arrive over the link; an update once the core holds
     ``n_steps x n_envs`` steps, and a last one on what remains at the end of the budget."""
     cfg, spec, n = core.cfg, core.spec, core.lc.n_envs
-    timers = {"env_s": 0.0, "update_s": 0.0, "eval_s": 0.0}
+    timers = {"env_s": 0.0, "update_s": 0.0, "eval_s": 0.0, "pretrain_s": 0.0}
+    t = time.time()
+    core.pretrain(log=lambda i, stats: log.write("pretrain", 0, update=i, **stats))
+    timers["pretrain_s"] = time.time() - t
     schedule = EvalSchedule(cfg.eval.every, cfg.eval.episodes, cfg.steps)
     if schedule.at_start:
         _evaluate(core, eval_env, log, t0, cfg.eval.episodes, timers)

@@ -178,6 +178,28 @@ class RobotOnPolicy(BaseModel):
     end of its episode (a realtime robot keeps moving while an actor waits): the steps after
     the rollout, chosen by the old version, reach the learner after its update and are
     dropped as stale; a realtime job must use it. No source; this project's choice."""
+    obs_norm: Literal["running", "none"] = "running"
+    """``running``: observations standardised (inside the policy and critic, so an export acts
+    on raw ones) by the mean and variance of every observation so far: the demos' if the job
+    has any, then each rollout's, folded in after its update, so the version that acted is
+    the one whose statistics it used (CleanRL's continuous PPO wraps its envs in gymnasium's
+    ``NormalizeObservation``; SB3's ``VecNormalize`` updates at every step). ``none``."""
+    bc_init_steps: int = Field(0, ge=0, le=1_000_000)
+    """Behaviour cloning on the job's demos (``datasets``) before the first rollout: this
+    many gradient steps regress the policy's mean action onto the demos' actions (squared
+    error in [-1, 1], as :mod:`learners.bc`) and the critic onto their discounted returns
+    (so the first advantages are not a random critic's). 0: from scratch, as the textbook;
+    demos need it. No source; the lecture's "PPO initialised by BC on the demos"."""
+    bc_init_batch: int = Field(256, ge=1, le=65_536)
+    """Demo transitions per behaviour-cloning step (:class:`learners.bc.BCConfig`'s)."""
+    bc_init_lr: float = Field(3e-4, gt=0, le=1)
+    """Adam learning rate of behaviour cloning (:class:`learners.bc.BCConfig`'s)."""
+    rollout_timeout_s: float = Field(10.0, gt=0, le=3600)
+    """How long the learner waits for its rollout to grow before it updates on what it
+    holds (``short_updates``): a robot that left the job, or hangs, would otherwise stall
+    the robots that sent their share and wait. In a realtime job the learner waits at least
+    three of an actor's batches at the task's control rate (a slow robot's steps come in
+    batches of ``actor.batch_size``). No source; this project's choice."""
 
 
 class RobotPPOConfig(RobotOnPolicy, PPOConfig):

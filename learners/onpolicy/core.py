@@ -17,13 +17,15 @@ there, as a truncation: GAE never crosses them.
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from learners.checkpoint import latest_checkpoint
 from learners.config import JobConfig
-from learners.core import JobCore
+from learners.core import PRETRAIN_LOG_EVERY, JobCore, load_demos
+from learners.networks import OBS_SCALE_FLOOR, set_obs_norm
 from learners.onpolicy.algos import OnPolicy
 from learners.onpolicy.rollout import RolloutBatch
 from learners.onpolicy.train import LEARNERS, Episodes
@@ -84,6 +86,35 @@ class Rollout:
         )  # fmt: skip
 
 
+class RunningStats:
+    """Mean and variance of every observation folded in so far (Chan et al.'s parallel
+    update, as SB3's ``RunningMeanStd`` and gymnasium's ``NormalizeObservation``)."""
+
+    def __init__(self, dim: int):
+        self.mean, self.var, self.count = np.zeros(dim), np.ones(dim), 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        n, mean, var = len(x), x.mean(0), x.var(0)
+        delta, total = mean - self.mean, self.count + n
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + var * n + delta**2 * self.count * n / total) / total
+        self.count = total
+
+    def loc_scale(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, max(std, floor)) as :func:`learners.networks.obs_stats` gives them."""
+        scale = np.maximum(np.sqrt(self.var), OBS_SCALE_FLOOR)
+        return torch.tensor(self.mean, dtype=torch.float32), torch.tensor(
+            scale, dtype=torch.float32
+        )
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "var": self.var.tolist(), "count": self.count}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mean, self.var, self.count = np.array(d["mean"]), np.array(d["var"]), d["count"]
+
+
 class OnPolicyCore(JobCore):
     """An on-policy learning state for one job on a robot task (its ``learner`` a
     :class:`~learners.onpolicy.configs.RobotOnPolicy`: PPO or A2C); arguments as
@@ -101,11 +132,20 @@ class OnPolicyCore(JobCore):
         self.transitions = 0
         """Env steps seen (the job's budget counts them): trained on, or dropped."""
         self.updates = 0
-        self.pretrained = True  # nothing to pre-train on
-        for k in ("transitions", "trained", "stale", "updates"):
+        self.stats = RunningStats(s.obs_dim) if lc.obs_norm == "running" else None
+        self.demos = load_demos(cfg.datasets, s, cfg.reward) if cfg.datasets else None
+        if self.stats is not None and self.demos is not None:
+            self.stats.update(self.demos.obs)
+            self._set_obs_norm()
+        self.pretrained = not lc.bc_init_steps  # behaviour cloning first, if asked
+        for k in ("transitions", "trained", "stale", "updates", "short_updates"):
             self.counters[k] += 0  # in every heartbeat from the start
         if resume and (ckpt := latest_checkpoint(self.out / "checkpoints")) is not None:
             self.resume(ckpt)
+
+    def _set_obs_norm(self) -> None:
+        set_obs_norm([m for m in (self.algo.policy, self.algo.critic) if m is not None],
+                     *self.stats.loc_scale())  # fmt: skip
 
     @property
     def actor(self) -> torch.nn.Module:
@@ -144,9 +184,72 @@ class OnPolicyCore(JobCore):
             return None
         # where the run was when the rollout began (CleanRL's annealing: never 0 in an update)
         self.algo.set_progress((self.transitions - n) / self.cfg.steps)
-        stats = self.algo.update(self.rollout.batch(self.algo))
+        batch = self.rollout.batch(self.algo)
+        stats = self.algo.update(batch)
+        if self.stats is not None:  # for the next version: this one acted with the old ones
+            self.stats.update(batch.obs.reshape(n, -1).numpy())
+            self._set_obs_norm()
         self.rollout.clear()
         self.updates += 1
         self.counters["updates"] = self.updates
         self.counters["trained"] += n
         return {**stats, "rollout": n, **self.episodes.percentiles()}
+
+    # -- behaviour cloning before the first rollout ------------------------------------------
+    def pretrain(self, beat=None, log=None) -> None:
+        """``bc_init_steps`` steps of behaviour cloning on the demos: the policy's mean action
+        onto theirs (squared error in [-1, 1]) and the critic onto their discounted returns,
+        one Adam of its own (the update loop's optimizer starts fresh at the first rollout).
+        ``beat()`` every step, ``log(step, stats)`` every :data:`PRETRAIN_LOG_EVERY`."""
+        lc, d = self.lc, self.demos
+        if self.pretrained or d is None or not len(d):
+            self.pretrained = True
+            return
+        policy, critic = self.algo.policy, self.algo.critic
+        obs = torch.as_tensor(d.obs, dtype=torch.float32)
+        low, high = policy.low, policy.high
+        target = 2 * (torch.as_tensor(d.action, dtype=torch.float32) - low) / (high - low) - 1
+        target = target.clamp(-1, 1)
+        returns = torch.as_tensor(demo_returns(d.reward, d.done, d.episode_index, lc.gamma),
+                                  dtype=torch.float32)  # fmt: skip
+        params = list(policy.net.parameters()) + list(critic.parameters())
+        opt = torch.optim.Adam(params, lr=lc.bc_init_lr)
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        for i in range(lc.bc_init_steps):
+            if beat is not None:
+                beat()
+            idx = torch.randint(len(obs), (min(lc.bc_init_batch, len(obs)),), generator=gen)
+            bc = (torch.tanh(policy.greedy(obs[idx])) - target[idx]).pow(2).sum(-1).mean()
+            v = (critic(obs[idx]) - returns[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            (bc + lc.vf_coef * v).backward()
+            opt.step()
+            if log is not None and ((i + 1) % PRETRAIN_LOG_EVERY == 0 or i + 1 == lc.bc_init_steps):
+                log(i + 1, {"bc_loss": float(bc.detach()), "value_loss": float(v.detach())})
+        self.counters["bc_init_steps"] = lc.bc_init_steps
+        self.pretrained = True
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def checkpoint(self, extra: dict | None = None) -> Path:
+        """Also the observation statistics, and whether behaviour cloning is done."""
+        obs_stats = None if self.stats is None else self.stats.state_dict()
+        return super().checkpoint(extra, obs_stats=obs_stats, pretrained=self.pretrained)
+
+    def resume(self, path: Path) -> dict:
+        st = super().resume(path)
+        self.pretrained = st.get("pretrained", True)
+        if self.stats is not None and st.get("obs_stats") is not None:
+            self.stats.load_state_dict(st["obs_stats"])  # the weights hold the same, set
+        return st
+
+
+def demo_returns(reward, done, episode, gamma: float) -> np.ndarray:
+    """Each demo step's discounted return to its episode's end (``done``, or the last step
+    of its episode in the dataset: a truncated demo bootstraps nothing)."""
+    reward, done, episode = np.asarray(reward), np.asarray(done) > 0, np.asarray(episode)
+    out, g = np.zeros(len(reward)), 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        last = t == len(reward) - 1 or episode[t + 1] != episode[t] or done[t]
+        g = reward[t] + (0.0 if last else gamma * g)
+        out[t] = g
+    return out

@@ -99,7 +99,7 @@ def minibatch_grads(learner, mb, adv: Tensor) -> tuple[dict[str, Tensor], list[T
 def _value_loss_grad(learner, mb):
     """(value loss, (vf_coef * d loss / d V, the critic's layer inputs))."""
     relu = learner.cfg.activation == "relu"
-    out, v_in = mlp_forward(learner.critic.net, mb.obs, relu)
+    out, v_in = mlp_forward(learner.critic.net, learner.critic.obs_norm(mb.obs), relu)
     v, n = out.squeeze(-1), mb.returns.numel()
     err = v - mb.returns
     c = learner.value_clip_range

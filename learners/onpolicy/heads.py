@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from learners.networks import tanh_gaussian_log_prob
+from learners.networks import ObsNorm, tanh_gaussian_log_prob
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
@@ -135,7 +135,8 @@ class TanhGaussianHead(PolicyHead):
     The log std is one learned vector, not a function of the state (SB3's and CleanRL's PPO;
     the SAC actor of :mod:`learners.networks` makes it state-dependent). The rollout keeps
     the pre-squash ``u``, so the log-prob of a stored action is exact (no ``atanh`` of a
-    clipped action).
+    clipped action). Observations are standardised first (:class:`ObsNorm`, identity until
+    set: the robot jobs' ``obs_norm``), so an exported head acts on raw observations.
 
     Args:
         obs_dim: observation size.
@@ -163,6 +164,7 @@ class TanhGaussianHead(PolicyHead):
         super().__init__()
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.hidden, self.activation, self.ortho_init = tuple(hidden), activation, ortho_init
+        self.obs_norm = ObsNorm(obs_dim)
         self.net = mlp(obs_dim, hidden, action_dim, activation, ortho_init, out_gain=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
         self.register_buffer(
@@ -174,7 +176,7 @@ class TanhGaussianHead(PolicyHead):
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """(mean of u ``(B, A)``, log std broadcast to it)."""
-        mean = self.net(obs)
+        mean = self.greedy(obs)
         return mean, self.log_std.expand_as(mean)
 
     def sample(self, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -196,7 +198,7 @@ class TanhGaussianHead(PolicyHead):
 
     def greedy(self, obs: Tensor) -> Tensor:
         """The mean of u (its tanh is the deterministic action)."""
-        return self.net(obs)
+        return self.net(self.obs_norm(obs))
 
     def to_env(self, actions: Tensor) -> np.ndarray:
         """tanh(u) scaled onto [low, high], clipped there (float error at the bounds)."""
@@ -228,14 +230,16 @@ def build_policy(config: dict) -> PolicyHead:
 
 
 class ValueHead(nn.Module):
-    """V(s), ``(B,)``: the critic of PPO, A2C, REINFORCE's learned baseline, TD(lambda)."""
+    """V(s), ``(B,)``: the critic of PPO, A2C, REINFORCE's learned baseline, TD(lambda);
+    observations standardised as the policy's (:class:`ObsNorm`, identity until set)."""
 
     def __init__(self, obs_dim: int, hidden=(64, 64), activation="tanh", ortho_init=True):
         super().__init__()
+        self.obs_norm = ObsNorm(obs_dim)
         self.net = mlp(obs_dim, hidden, 1, activation, ortho_init, out_gain=1.0)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return self.net(obs).squeeze(-1)
+        return self.net(self.obs_norm(obs)).squeeze(-1)
 
 
 class QHead(nn.Module):

@@ -15,6 +15,9 @@ On-policy, one rollout per policy version:
   ``stale`` and ``trained`` counts); the rest of that batch is stale;
 - when the job's budget has arrived it updates on what the last rollout holds and publishes,
   so the actors' final evaluation runs the last weights;
+- when the rollout has not grown for ``rollout_timeout_s`` (a robot left, or hangs) it
+  updates on what it holds (``short_updates``), so the other robots, waiting with their
+  share sent, go on;
 - a restart resumes from the last checkpoint (written after an update, at the end of its
   batch) and takes what the log holds past it (:meth:`OnPolicyLearner.run`).
 """
@@ -38,6 +41,16 @@ class OnPolicyLearner(Learner):
     core_cls = OnPolicyCore
     core: OnPolicyCore
     _refilling = False  # ingesting a restart's log
+    _grew_at = 0.0  # monotonic time the rollout last grew
+
+    @property
+    def rollout_timeout_s(self) -> float:
+        """:attr:`RobotOnPolicy.rollout_timeout_s`, at least three of an actor's batches at
+        the task's rate in a realtime job."""
+        t = self.cfg.learner.rollout_timeout_s
+        if self.cfg.pacing == "realtime":
+            t = max(t, 3 * self.cfg.actor.batch_size / self.core.spec.control_freq)
+        return t
 
     def _unbelievable(self, batch: TransitionBatch, tr) -> str | None:
         why = super()._unbelievable(batch, tr)
@@ -82,6 +95,7 @@ class OnPolicyLearner(Learner):
             self.core.add(i, obs=rows.obs[k:j], u=u[k:j], reward=rows.reward[k:j],
                           terminated=terminated[k:j], truncated=truncated[k:j],
                           next_obs=rows.next_obs[k:j], index=index[k:j])  # fmt: skip
+            self._grew_at = time.monotonic()
             k = j
             if self.core.full and not self._refilling:
                 self.train()
@@ -100,11 +114,18 @@ class OnPolicyLearner(Learner):
                          update_s=time.perf_counter() - t, **stats)  # fmt: skip
         self.publish()
 
+    def stalled(self) -> bool:
+        """The rollout holds steps but has not grown for :attr:`rollout_timeout_s`."""
+        waited = time.monotonic() - self._grew_at
+        return len(self.core.rollout) >= 2 and waited > self.rollout_timeout_s
+
     def run(self, stop: threading.Event) -> None:
         # a restart: the steps the log holds past the checkpoint count towards the budget;
         # those of the checkpoint's version (its weights, this learner's) go into the
         # rollout, later ones (chosen by weights it never had) are stale. Nothing is
         # published until the refill has numbered the weights past the log's versions.
+        if not self.core.pretrained:  # behaviour cloning on the demos, before version 1
+            self.pretrain()
         self._refilling = True
         try:
             self.refill()
@@ -119,6 +140,9 @@ class OnPolicyLearner(Learner):
             spent = self.transitions >= self.cfg.steps
             if spent and self.published_at != (self.updates, self.transitions):
                 self.train()  # the budget's last steps
+            elif self.stalled():
+                self.counters["short_updates"] += 1
+                self.train()  # a robot's share will not come
             b = self.inbox.get(timeout=0.05)
             if b is not None:
                 self.take(b)

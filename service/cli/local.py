@@ -114,6 +114,10 @@ def train(
     final_eval_episodes: Annotated[int | None, typer.Option(min=0, help="(50)")] = None,
     reward: Annotated[str | None, typer.Option(help="sparse or dense (sparse).")] = None,
     utd: Annotated[int | None, typer.Option(min=1, help="Critic updates per env step (1).")] = None,
+    bc_init_steps: Annotated[
+        int | None,
+        typer.Option(min=0, help="ppo, a2c: behaviour cloning steps on --demos first (0)."),
+    ] = None,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP)] = None,
 ) -> None:
     """Train a policy in one process (env and learner together), with periodic evaluation."""
@@ -127,7 +131,7 @@ def train(
         config, task=task, datasets=[str(d) for d in demos] if demos else None, steps=steps,
         seed=seed, reward=reward, **{"learner.algo": algo, "eval.every": eval_every,
         "eval.episodes": eval_episodes, "eval.final_episodes": final_eval_episodes,
-        "learner.utd_ratio": utd},
+        "learner.utd_ratio": utd, "learner.bc_init_steps": bc_init_steps},
     )  # fmt: skip
     if cfg.learner.algo == "bc" and not cfg.datasets:
         fail("learner.algo bc needs demonstrations (--demos)")

@@ -35,7 +35,12 @@ def test_defaults_and_a_round_trip(tmp_path):
         ({"learner": {"algo": "ppo"}, "num_actors": 2}, "num_actors: Value error, ppo's envs"),
         ({"learner": {"algo": "ppo", "n_envs": 2}}, "num_actors: Value error, ppo's envs"),
         ({"learner": {"algo": "ppo"}, "interventions": "scripted"}, "interventions: Value error"),
-        ({"learner": {"algo": "ppo"}, "datasets": ["d"]}, "datasets: Value error, ppo learns"),
+        ({"learner": {"algo": "ppo"}, "datasets": ["d"]}, "datasets: Value error, ppo uses demos"),
+        (
+            {"learner": {"algo": "ppo", "bc_init_steps": 10}},
+            "datasets: Value error, learner.bc_init",
+        ),
+        ({"learner": {"algo": "ppo"}, "warm_start": ["j"]}, "warm_start: Value error, ppo learns"),
         ({"learner": {"algo": "a2c"}, "pacing": "realtime"}, "pacing: Value error, a realtime"),
         ({"learner": {"algo": "reinforce"}}, "learner:"),
         ({"learner": {"algo": "a2c", "n_steps": 1}}, "learner.n_steps: Input should be greater"),

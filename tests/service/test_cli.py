@@ -67,6 +67,29 @@ def test_train_ppo_on_lift_in_one_process(tmp_path):
     assert json.loads(p.stdout)["episodes"] == 1
 
 
+def test_train_ppo_from_behaviour_cloning_of_demos(tmp_path, lift_demos):
+    """``--bc-init-steps`` with ``--demos``: cloning rows before the first rollout, and the
+    exported policy standardises observations by the demos' statistics and the rollouts'."""
+    run = tmp_path / "run"
+    _run(
+        "train", "--algo", "ppo", "--task", "lift", "--steps", "100", "--out", str(run),
+        "--demos", str(lift_demos), "--bc-init-steps", "1000", "--eval-every", "0",
+        "--eval-episodes", "0", "--final-eval-episodes", "1",
+    )  # fmt: skip
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    pre = [r for r in rows if r["kind"] == "pretrain"]
+    assert [r["update"] for r in pre] == [500, 1000]
+    assert pre[-1]["bc_loss"] < pre[0]["bc_loss"], pre
+    assert [r["rollout"] for r in rows if r["kind"] == "train"] == [100]
+    from safetensors.torch import load_file
+
+    state = load_file(run / "policy" / "actor.safetensors")
+    assert state["obs_norm.loc"].abs().sum() > 0 and (state["obs_norm.scale"] != 1).any()
+    p = _run("train", "--algo", "ppo", "--task", "lift", "--steps", "100", "--out",
+             str(tmp_path / "r2"), "--bc-init-steps", "10", check=False)  # fmt: skip
+    assert p.returncode != 0 and "learner.bc_init_steps needs demos" in p.stdout + p.stderr
+
+
 def _write_cfg(tmp_path, **over):
     """A --config file of a small, quick learner; ``over``: more (or other) top-level keys."""
     cfg = tmp_path / "cfg.json"

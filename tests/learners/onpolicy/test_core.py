@@ -78,3 +78,82 @@ def test_a2c_trains_on_lift_in_one_process_through_the_same_core(tmp_path):
     assert [r["rollout"] for r in rows] == [10] * 4 and summary["algo"] == "a2c"
     assert all(r["minibatches"] == 1 and r["approx_kl"] > 0 for r in rows)  # one step each
     assert summary["final_eval"]["episodes"] == 1
+
+
+def test_running_statistics_equal_those_of_everything_folded_in():
+    from learners.onpolicy.core import RunningStats
+
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (5, 50, 1, 200)]
+    st = RunningStats(4)
+    for p in parts:
+        st.update(p)
+    every = np.concatenate(parts)
+    np.testing.assert_allclose(st.mean, every.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(st.var, every.var(0), rtol=1e-4)
+
+
+def test_an_update_folds_its_rollout_into_the_observation_norm_the_next_version_acts_with(
+    tmp_path,
+):
+    """The version that collected a rollout keeps its statistics through the update; the
+    next one standardises by the rollout's, in torch and in the actor's numpy form alike."""
+    from learners.config import JobConfig
+    from learners.inference import NumpyGaussianHead
+    from learners.onpolicy.core import OnPolicyCore
+
+    cfg = JobConfig(task="lift", steps=64, learner={"algo": "ppo", "n_steps": 32, "epochs": 1,
+                                                     "minibatches": 1, "hidden": [8]})  # fmt: skip
+    core = OnPolicyCore(cfg, tmp_path, resume=False)
+    head = core.algo.policy
+    assert head.obs_norm.loc.abs().sum() == 0  # identity before any data
+    d = core.spec.obs_dim
+    r = rows(list(range(32)), obs_dim=d, action_dim=core.spec.action_dim)
+    r["obs"] = (r["obs"] * 3 + 5).astype(np.float32)
+    core.add(0, **r)
+    assert core.update() is not None
+    torch.testing.assert_close(head.obs_norm.loc, torch.from_numpy(r["obs"].mean(0)), atol=1e-3,
+                               rtol=1e-3)  # fmt: skip
+    torch.testing.assert_close(core.algo.critic.obs_norm.loc, head.obs_norm.loc)
+    obs = r["obs"][3]
+    fast = NumpyGaussianHead(head)
+    np.testing.assert_allclose(fast.mean(obs), head.greedy(torch.from_numpy(obs)).detach(),
+                               rtol=1e-4, atol=1e-5)  # fmt: skip
+
+
+def test_behaviour_cloning_brings_the_policy_onto_the_demos_and_the_critic_onto_their_returns(
+    tmp_path, lift_demos
+):
+    from learners.config import JobConfig
+    from learners.onpolicy.core import OnPolicyCore, demo_returns
+
+    cfg = JobConfig(task="lift", steps=64, datasets=[str(lift_demos)], seed=1,
+                    learner={"algo": "ppo", "n_steps": 32, "bc_init_steps": 400,
+                             "bc_init_lr": 1e-3})  # fmt: skip
+    core = OnPolicyCore(cfg, tmp_path, resume=False)
+    d, policy, critic = core.demos, core.algo.policy, core.algo.critic
+    obs = torch.as_tensor(d.obs)
+    target = torch.as_tensor(d.action).clamp(-1, 1)
+    returns = torch.as_tensor(demo_returns(d.reward, d.done, d.episode_index, 0.99))
+
+    def errors():
+        with torch.no_grad():
+            bc = (torch.tanh(policy.greedy(obs)) - target).pow(2).sum(-1).mean()
+            return float(bc), float((critic(obs) - returns).pow(2).mean())
+
+    assert not core.pretrained
+    bc0, v0 = errors()
+    logged = []
+    core.pretrain(log=lambda i, s: logged.append(i))
+    bc1, v1 = errors()
+    assert core.pretrained and logged[-1] == 400
+    assert bc1 < 0.5 * bc0 and v1 < 0.5 * v0, (bc0, bc1, v0, v1)
+    # the demos' statistics standardise the observations from the start
+    torch.testing.assert_close(policy.obs_norm.loc, obs.mean(0), atol=1e-4, rtol=1e-4)
+
+
+def test_discounted_demo_returns_end_at_each_episode():
+    from learners.onpolicy.core import demo_returns
+
+    got = demo_returns([0, 1, 0, 0, 1], [0, 1, 0, 0, 0], [0, 0, 1, 1, 1], 0.5)
+    np.testing.assert_allclose(got, [0.5, 1.0, 0.25, 0.5, 1.0])

@@ -52,3 +52,39 @@ def test_only_the_current_versions_steps_are_trained_on_and_the_rest_counted(lin
     assert len(learner.core.rollout) == 3 and c["transitions"] == 17 == learner.transitions
     assert c["lost"] == 0 and c["duplicates"] == 0
     learner.close()
+
+
+def test_a_rollout_that_stops_growing_is_updated_on_as_it_stands(link, tmp_path):
+    """Two robots, one of which sent its share and one that left: after the timeout the
+    learner updates on the one share and publishes, so the robot that waits goes on."""
+    import threading
+    import time
+
+    cfg = JobConfig(task="lift", steps=1000, num_actors=2, checkpoint_every=1_000_000,
+                    learner={"algo": "ppo", "n_envs": 2, "n_steps": 8, "epochs": 1,
+                             "minibatches": 2, "hidden": [16], "rollout_timeout_s": 0.5})  # fmt: skip
+    from robot_io.messages import encode
+
+    keys = Keys("olpt")
+    learner, actor = OnPolicyLearner(link(), keys, cfg, tmp_path), link()
+    stop = threading.Event()
+    thread = threading.Thread(target=learner.run, args=(stop,))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10
+        while learner.version != 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # actor 0's whole share, over the link; actor 1 sends nothing
+        actor.put(keys.transitions_of(0), encode(batch(0, [1] * 8)))
+        while learner.transitions < 8 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        assert (learner.version, learner.counters["short_updates"]) == (1, 0)  # not yet
+        while learner.version != 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        c = learner.counters
+        assert (learner.version, c["short_updates"], c["updates"], c["trained"]) == (2, 1, 1, 8)
+    finally:
+        stop.set()
+        thread.join(10)
+        learner.close()
