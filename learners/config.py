@@ -31,7 +31,7 @@ from learners.sac import SACConfig
 from robot_io.cpus import PLACEMENTS
 from robot_io.safety import SafetyConfig
 from robot_io.strict import Config
-from robot_io.tasks import TASKS
+from robot_io.tasks import TASKS, UnknownTaskError, get_task
 
 
 def _algo(v) -> str:
@@ -182,17 +182,28 @@ class JobConfig(Config):
     @field_validator("task")
     @classmethod
     def _registered(cls, v: str) -> str:
+        """A registered task with continuous actions, or ``gym:<id>``: any gymnasium env
+        with a Box action space that can be made here (its spec read off the env)."""
+        if v.startswith("gym:"):
+            try:
+                spec = get_task(v)
+            except UnknownTaskError as e:
+                raise ValueError(str(e).strip("'\"")) from None
+            if spec.discrete:
+                raise ValueError(f"task {v!r} has discrete actions; a job acts in a box")
+            return v
         if v in TASKS and v not in JOB_TASKS:
             raise ValueError(f"task {v!r} has discrete actions; a job's: {', '.join(JOB_TASKS)}")
         if v not in TASKS:
-            raise ValueError(f"unknown task {v!r}; registered: {', '.join(JOB_TASKS)}")
+            raise ValueError(f"unknown task {v!r}; registered: {', '.join(JOB_TASKS)}, or "
+                             "gym:<gymnasium env id>")  # fmt: skip
         return v
 
     @field_validator("interventions")
     @classmethod
     def _supervisable(cls, v: str, info: ValidationInfo) -> str:
         task = info.data.get("task")
-        if v == "scripted" and task in TASKS and TASKS[task].backend != "robosuite":
+        if v == "scripted" and task is not None and get_task(task).backend != "robosuite":
             raise ValueError(
                 f"the simulated human supervises robosuite tasks (it watches their end "
                 f"effector and staged reward), not {task!r}"

@@ -50,6 +50,11 @@ def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
 
+MAX_HELD_EVALS = 64
+"""Evaluations the runner holds for the learner's heartbeat to confirm their weights version
+(more are judged at once: a flood of rows naming versions never sent cannot grow memory)."""
+
+
 @dataclass
 class RunResult:
     ok: bool
@@ -116,6 +121,7 @@ class JobRunner:
         self.evals: list[dict] = []
         self.last_heartbeats: dict[str, dict] = {}
         self._max_version = 0
+        self._held_evals: list[Metrics] = []  # of versions the heartbeats do not show yet
         self.book = RobotBook(spec.num_actors, spec.robots_here, self.event)
         self.eval_merge = EvalMerge()
 
@@ -249,8 +255,8 @@ class JobRunner:
                 bar.close()
             self.stop_all()
             time.sleep(0.2)  # the last heartbeats (sent on exit) carry the final counters
-            self._drain_metrics(None)
             self._note_heartbeats()
+            self._drain_metrics(None, final=True)
             self._take_evals(self.eval_merge.flush(everything=True))
             self._write_robots(force=True)
             summary = self._summary(reason, time.time() - t0)
@@ -262,9 +268,12 @@ class JobRunner:
             (self.dir / "pids.json").unlink(missing_ok=True)
         return RunResult(reason is None, reason, summary)
 
-    def _accept(self, m: Metrics) -> bool:
+    def _accept(self, m: Metrics, final: bool = False) -> bool:
         """Whether a metrics row is believable; the others are dropped and counted
-        (``dropped.metrics.<why>``) and never reach metrics.jsonl or the job's evaluations."""
+        (``dropped.metrics.<why>``) and never reach metrics.jsonl or the job's evaluations.
+        An evaluation of a weights version the learner's heartbeats do not show yet is held
+        (``_held_evals``) and judged again at the next drain; ``final``: at the job's end,
+        after the last heartbeats, when it is judged for good."""
         why = None
         if not 0 <= m.step <= STEP_SLACK * self.spec.steps * self.spec.num_actors:
             why = "step"
@@ -272,8 +281,19 @@ class JobRunner:
             why = "index"
         elif m.row == "eval" and m.role == "actor":
             row = EvalRow.check(m.values)
-            if row is None or row.policy_version > self._published():
-                why = "eval"  # not an evaluation, or of a version the learner never sent
+            if row is None:
+                why = "eval"  # not an evaluation
+            elif (
+                row.policy_version > self._published()
+                and not final
+                and (len(self._held_evals) < MAX_HELD_EVALS)
+            ):
+                # a version newer than the learner's last heartbeat said it sent: a fast
+                # evaluation can come before that heartbeat; held until it does
+                self._held_evals.append(m)
+                return False
+            elif row.policy_version > self._published():
+                why = "eval"  # of a version the learner never sent
             elif row.parts != eval_parts(
                 self.spec.eval.final_episodes if row.final else self.spec.eval.episodes,
                 self.spec.num_actors,
@@ -291,11 +311,15 @@ class JobRunner:
         self._max_version = max(self._max_version, int(hb.get("counters", {}).get("version", 0)))
         return self._max_version
 
-    def _drain_metrics(self, bar) -> None:
+    def _drain_metrics(self, bar, final: bool = False) -> None:
+        held, self._held_evals = self._held_evals, []
+        for m in held:
+            if self._accept(m, final):
+                self._take_metrics(m, bar)
         for role, inbox in self.metrics_in.items():
             for m in inbox.drain():
                 m.role = role
-                if self._accept(m):
+                if self._accept(m, final):
                     self._take_metrics(m, bar)
 
     def _take_metrics(self, m: Metrics, bar) -> None:

@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,35 @@ def test_run_a_whole_job_over_the_link_with_config_overrides(recorded, tmp_path)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["lost_transitions"] == 0 and summary["final_eval"]["episodes"] == 1
     assert list((run / "logs").glob("*.mcap")) and (run / "checkpoints").exists()
+
+
+def test_a_job_on_any_gymnasium_env_runs_over_the_link(tmp_path):
+    """``"task": "gym:<id>"`` (a continuous env no task registers) as a whole job: robot,
+    actor, learner and recorder over zenoh; every step in the learner and the log, and the
+    final evaluation kept even though it runs faster than the learner's heartbeat tells the
+    runner which weights it sent."""
+    from mcap.reader import make_reader
+
+    from learners.config import ConfigError, parse_config
+
+    cfg = tmp_path / "pendulum.json"
+    doc = {"task": "gym:Pendulum-v1", "steps": 400, "reward": "dense",
+           "learner": {"pretrain_steps": 0, "hidden": [32, 32]},
+           "eval": {"every": 0, "episodes": 0, "final_episodes": 2}}  # fmt: skip
+    cfg.write_text(json.dumps(doc))
+    run = tmp_path / "run"
+    _run("run", "--config", str(cfg), "--out", str(run))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["ok"] and summary["env_steps"] == 400 and summary["lost_transitions"] == 0
+    assert summary["final_eval"]["episodes"] == 2, summary["runner_counters"]
+    assert summary["final_eval"]["mean_length"] == 200  # Pendulum's horizon
+    assert summary["heartbeats"]["learner/0"]["counters"]["transitions"] == 400
+    with open(summary["mcap"][0], "rb") as f:
+        topics = Counter(c.topic for _, c, _ in make_reader(f).iter_messages())
+    assert any(t.endswith("/transitions/0") for t in topics), topics
+    for bad, why in ((doc | {"task": "gym:CartPole-v1"}, "has discrete actions"),
+                     (doc | {"task": "gym:NoSuchEnv-v0"}, "NoSuchEnv"),
+                     (doc | {"interventions": "scripted"}, "supervises robosuite tasks")):  # fmt: skip
+        cfg.write_text(json.dumps(bad))
+        with pytest.raises(ConfigError, match=why):
+            parse_config(cfg)
