@@ -17,7 +17,9 @@ evaluated at its learner's checkpoints (every ``--save-freq`` optimisation steps
 and is not run again (resumable); ``results.json`` and ``table.md`` hold them all. A LeRobot
 process still running at its hard timeout (``--lerobot-timeout``, default the minutes bound +
 5 min) is killed and the run recorded as "hung after N s"; one that fails is recorded with
-its error.
+its error. ``--kill-actor-at S``: each system's actor gets a ``kill -9`` S seconds into
+its run (hilserve's runner restarts it; LeRobot's actor is started again with the same
+command, as its user would); the table says what came after (LeRobot #3979 reports a hang).
 """
 
 from __future__ import annotations
@@ -25,8 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -86,6 +90,12 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
         return [p.pid, *(k.pid for k in kids)]
 
     status = "ok"
+    kill: dict = {}
+    if args.kill_actor_at is not None:  # kill -9 of the actor; the runner restarts it
+        at = t0 + args.kill_actor_at
+        threading.Thread(
+            target=_kill_actor, args=(roots, roles, kill, t0, at, p), daemon=True
+        ).start()
     mon = ProcMonitor(roots, lambda q: roles.get(q.pid, "?"), recursive=False)
     with mon:
         try:
@@ -117,6 +127,10 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
     out = {"system": "hilserve", "seed": seed, "status": status, "wall_s": wall,
            "env_steps": s.get("env_steps"), "curve": curve, "lost": s.get("lost_transitions"),
            "procs": mon.figures(), "errors": {}}  # fmt: skip
+    if kill:
+        restarts = sum(r.get("restarts", 0) for r in s.get("robots", []))
+        kill |= {"restarts": restarts, "recovered": bool(s.get("ok")) and restarts > 0}
+        out["actor_kill"] = kill
     try:
         from benchmarks.robots import figures
 
@@ -132,6 +146,37 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
             out["actor_steps_per_s"] = learner.get("transitions", 0) / max(t_b - t_a, 1e-9)
             out["updates"] = learner.get("updates")
     return out
+
+
+def _kill_actor(roots, roles: dict, kill: dict, t0: float, at: float, runner) -> None:
+    """SIGKILL the job's actor process (by its role) at ``at``, once it has run for 10 s
+    (one that dies while it starts fails the job, by the runner's rule); noting when."""
+    import psutil
+
+    time.sleep(max(at - time.time(), 0))
+    while runner.poll() is None:
+        pid = next((q for q in roots() if roles.get(q) == "actor"), None)
+        try:
+            up = pid is not None and time.time() - psutil.Process(pid).create_time() > 10
+        except psutil.Error:
+            up = False
+        if up:
+            os.kill(pid, signal.SIGKILL)
+            kill["at_s"] = time.time() - t0
+            return
+        time.sleep(0.5)
+
+
+def kill_note(r: dict) -> str:
+    """The actor-kill column: when, and what came after."""
+    k = r.get("actor_kill")
+    if not k:
+        return "-"
+    if "restarts" in k:  # hilserve: the runner's restart
+        return (f"at {k['at_s']:.0f} s: restarted {k['restarts']}x, "
+                f"{'finished' if k['recovered'] else 'did not finish'}")  # fmt: skip
+    return (f"at {k['at_s']:.0f} s, started again: {k['episodes_after']} episodes and "
+            f"{k['updates_after']} learner steps after ({'recovered' if k['recovered'] else 'no progress'})")  # fmt: skip
 
 
 def _last_line(log: Path) -> str | None:
@@ -196,13 +241,15 @@ def row(r: dict) -> str:
     return (f"| {r['system']} | {r['seed']} | {status} | {r.get('env_steps')} | {r['wall_s'] / 60:.1f} | "
             f"{pts or '-'} | {s90 if s90 is not None else '-'} | {f(m90)} | {fin_s} | "
             f"{f(r.get('updates_per_s'))} | {f(r.get('actor_steps_per_s'))} | {procs or '-'} | "
-            f"{'-' if r.get('lost') is None else r['lost']} |")  # fmt: skip
+            f"{'-' if r.get('lost') is None else r['lost']} | {kill_note(r)} |")  # fmt: skip
 
 
 HEADER = (
     "| system | seed | status | env steps | wall (min) | success % at env step (evaluations) | "
     "env steps to 90% | min to 90% | final | learner updates/s | actor env steps/s | "
-    "CPU (% of a core) and peak RSS per process | lost |\n" + "|---" * 13 + "|"
+    "CPU (% of a core) and peak RSS per process | lost | actor killed (kill -9) |\n"
+    + "|---" * 14
+    + "|"
 )
 
 
@@ -225,6 +272,9 @@ def main() -> None:
     ap.add_argument("--grace", type=float, default=30.0, help="SIGINT -> SIGKILL (s)")
     ap.add_argument("--eval-timeout", type=float, default=600.0)
     ap.add_argument("--gl", default=os.environ.get("MUJOCO_GL", "egl"), help="MUJOCO_GL")
+    ap.add_argument("--kill-actor-at", type=float, default=None,
+                    help="kill -9 each system's actor this many s into its run (then hilserve's "
+                    "runner restarts it; LeRobot's is started again, as a user would)")  # fmt: skip
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     demos = record_demos_once(args.out, args.demos)

@@ -225,9 +225,14 @@ def run_lerobot(run_dir: Path, demos: Path, seed: int, steps: int, minutes: floa
             procs["actor"] = _start("lerobot.rl.actor", cfg_path, logs["actor"], env)
             names[procs["actor"].pid] = "actor"
         hard = args.lerobot_timeout or minutes * 60 + 300
+        kill: dict = {}
         while True:
             time.sleep(1.0)
             el = time.time() - t0
+            at = getattr(args, "kill_actor_at", None)
+            alive = procs.get("actor") is not None and procs["actor"].poll() is None
+            if at is not None and not kill and el > at and alive:
+                kill = kill_and_restart_actor(procs, names, cfg_path, logs, env, t0)
             dead = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
             if "actor" in dead or "learner" in dead:
                 if dead.get("actor") == 0 and "learner" not in dead:
@@ -285,7 +290,26 @@ def run_lerobot(run_dir: Path, demos: Path, seed: int, steps: int, minutes: floa
         "lost": None,  # LeRobot counts no transitions lost; its buffer size goes to wandb only
         "tails": {n: _tail(log) for n, log in logs.items()} if status != "ok" else {},
     }
+    if kill:  # what came after the restart: its episodes and the learner's steps
+        eps_after = len(eps) - kill["episodes_before"]
+        upd_after = len(opt) - kill["updates_before"]
+        kill |= {"episodes_after": eps_after, "updates_after": upd_after,
+                 "recovered": eps_after > 0 and upd_after > 0}  # fmt: skip
+        result["actor_kill"] = kill
     return result
+
+
+def kill_and_restart_actor(procs, names, cfg_path: Path, logs, env, t0: float) -> dict:
+    """``kill -9`` of LeRobot's actor (its process group), then the same command again, as a
+    user restarts it; the counts before, for what comes after."""
+    before = {"episodes_before": len(actor_episodes(logs["actor"])),
+              "updates_before": len(learner_steps(logs["learner"]))}  # fmt: skip
+    os.killpg(procs["actor"].pid, signal.SIGKILL)
+    procs["actor"].wait()
+    at = time.time() - t0
+    procs["actor"] = _start("lerobot.rl.actor", cfg_path, logs["actor"], env)
+    names[procs["actor"].pid] = "actor"
+    return {"at_s": at, **before}
 
 
 def rate(points: list[tuple[float, int]]) -> float | None:

@@ -44,6 +44,14 @@ def run(
         str,
         typer.Option(help="Router address; 0.0.0.0 (or this host's) lets robots elsewhere in."),
     ] = "127.0.0.1",
+    max_restarts: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Restarts of a crashed or hung process, per robot and for "
+            "the learner and recorder, as `hilserve serve` (3).",
+        ),
+    ] = 3,
     config: Annotated[Path | None, typer.Option(help=CONFIG_HELP)] = None,
     resume: Annotated[
         bool, typer.Option(help="Continue the job in --out from its last checkpoint.")
@@ -56,7 +64,7 @@ def run(
         if not (out / "job.json").exists():
             fail(f"--resume: {out} holds no job.json")
         job_id = (out / "job_id").read_text().strip() if (out / "job_id").exists() else out.name
-        _run_job(job_id, job_config(out / "job.json"), out, port, host)
+        _run_job(job_id, job_config(out / "job.json"), out, port, host, max_restarts)
         return
     if (out / "checkpoints").exists() or (out / "job.json").exists():
         fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
@@ -70,14 +78,14 @@ def run(
         **{"eval.every": eval_every, "eval.episodes": eval_episodes,
            "eval.final_episodes": final_eval_episodes},
     )  # fmt: skip
-    _run_job(job or new_job_id(), cfg, out, port, host)
+    _run_job(job or new_job_id(), cfg, out, port, host, max_restarts)
 
 
-def _run_job(job_id: str, cfg, out: Path, port: int | None, host: str) -> None:
+def _run_job(job_id: str, cfg, out: Path, port: int | None, host: str, max_restarts: int) -> None:
     from service.runner import JobRunner
 
     try:
-        runner = JobRunner(job_id, cfg, out, port=port, host=host)
+        runner = JobRunner(job_id, cfg, out, port=port, host=host, max_restarts=max_restarts)
     except ValueError as e:
         fail(str(e))
     result = runner.run()
