@@ -4,12 +4,13 @@ the variants' knobs, and its log readers read LeRobot's log lines."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import pytest
 
-pytest.importorskip("gym_hil")
-pytest.importorskip("lerobot.rl.train_rl")
+if not all(importlib.util.find_spec(m) for m in ("gym_hil", "grpc")):  # not imported here
+    pytest.skip("needs the benchmark group (uv sync --group benchmark)", allow_module_level=True)
 
 
 def _demos(tmp_path):
@@ -21,24 +22,44 @@ def _demos(tmp_path):
     return d
 
 
+PARSE = """
+import json, sys
+import draccus
+from lerobot.rl.train_rl import TrainRLServerPipelineConfig
+
+p = draccus.parse(TrainRLServerPipelineConfig, config_path=sys.argv[1], args=[])
+print(json.dumps({"task": p.env.task, "fps": p.env.fps,
+                  "features": list(p.policy.input_features), "online_steps": p.policy.online_steps,
+                  "seed": p.seed, "batch_size": p.batch_size,
+                  "port": p.policy.actor_learner_config.learner_port,
+                  "action_max": p.policy.dataset_stats["action"]["max"],
+                  "temperature_init": p.algorithm.temperature_init,
+                  "discount": p.algorithm.discount}))
+"""
+
+
 @pytest.mark.parametrize("variant", ["defaults", "matched"])
 def test_lerobots_parser_takes_the_config(tmp_path, variant):
-    import draccus
-    from lerobot.rl.train_rl import TrainRLServerPipelineConfig
+    """LeRobot's own parser, in a process of its own: importing lerobot loads OpenCV, whose
+    GL libraries break MuJoCo's EGL rendering for the rest of a process (gym-hil's envs)."""
+    import subprocess
+    import sys
 
     from benchmarks.versus_lerobot_side import lerobot_config
 
     cfg = lerobot_config(_demos(tmp_path), 3, 500, 50123, variant, 200)
     path = tmp_path / "train_config.json"
     path.write_text(json.dumps(cfg))
-    parsed = draccus.parse(TrainRLServerPipelineConfig, config_path=str(path), args=[])
-    assert parsed.env.task == "PandaPickCube-v0" and parsed.env.fps == 10
-    assert list(parsed.policy.input_features) == ["observation.state"]
-    assert parsed.policy.online_steps == 500 and parsed.seed == 3 and parsed.batch_size == 256
-    assert parsed.policy.actor_learner_config.learner_port == 50123
-    assert parsed.policy.dataset_stats["action"]["max"] == [1.0, 1.0, 1.0, 2.0]
-    assert parsed.algorithm.temperature_init == 0.01
-    assert parsed.algorithm.discount == (0.97 if variant == "matched" else 0.99)
+    out = subprocess.run([sys.executable, "-c", PARSE, str(path)], capture_output=True,
+                         text=True, timeout=120, check=True).stdout  # fmt: skip
+    parsed = json.loads(out.strip().splitlines()[-1])
+    assert parsed["task"] == "PandaPickCube-v0" and parsed["fps"] == 10
+    assert parsed["features"] == ["observation.state"]
+    assert (parsed["online_steps"], parsed["seed"], parsed["batch_size"]) == (500, 3, 256)
+    assert parsed["port"] == 50123
+    assert parsed["action_max"] == [1.0, 1.0, 1.0, 2.0]
+    assert parsed["temperature_init"] == 0.01
+    assert parsed["discount"] == (0.97 if variant == "matched" else 0.99)
 
 
 def test_the_log_readers(tmp_path):

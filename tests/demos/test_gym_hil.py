@@ -5,6 +5,8 @@ observations), which both LeRobot's offline replay buffer and hilserve's importe
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -16,6 +18,21 @@ from demos.validate import import_dataset
 
 # after robot_io.tasks (imported above) set MUJOCO_GL=egl: gym-hil renders headless then
 pytest.importorskip("gym_hil")
+
+
+LEROBOT_BUFFER = """
+import json, sys
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.rl.buffer import ReplayBuffer
+
+ds = LeRobotDataset("local/demos", root=sys.argv[1], video_backend="pyav")
+keys = ["observation.state", "observation.environment_state"]
+rb = ReplayBuffer.from_lerobot_dataset(ds, device="cpu", state_keys=keys)
+n = len(rb)
+print(json.dumps({"n": n, "rewards": float(rb.rewards[:n].sum()),
+                  "actions": rb.actions[:n].tolist(),
+                  "complementary_info": sorted(rb.complementary_info)}))
+"""
 
 
 def test_the_scripted_expert_picks_the_cube():
@@ -38,15 +55,14 @@ def test_demos_have_lerobots_features_and_hilserve_imports_them(tmp_path):
     actions = np.stack(pq.read_table(data).column("action").to_numpy(zero_copy_only=False))
     assert set(np.unique(actions[:, 3])) <= {0.0, 1.0, 2.0}  # gym-hil's gripper units
     assert 2.0 in actions[:, 3]  # the grasp
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.rl.buffer import ReplayBuffer
-
-    ds = LeRobotDataset("local/demos", root=tmp_path / "demos", video_backend="pyav")
-    state_keys = ["observation.state", "observation.environment_state"]
-    rb = ReplayBuffer.from_lerobot_dataset(ds, device="cpu", state_keys=state_keys)
-    assert len(rb) == rep.frames and float(rb.rewards[: len(rb)].sum()) == 3.0
-    np.testing.assert_array_equal(rb.actions[: len(rb)].numpy(), actions)
-    assert set(rb.complementary_info) == {"discrete_penalty"}
+    # LeRobot's replay buffer, in a process of its own: lerobot.rl imports OpenCV, whose GL
+    # libraries break MuJoCo's EGL rendering for the rest of a process (later gym-hil envs)
+    out = subprocess.run([sys.executable, "-c", LEROBOT_BUFFER, str(tmp_path / "demos")],
+                         capture_output=True, text=True, timeout=300, check=True).stdout  # fmt: skip
+    rb = json.loads(out.strip().splitlines()[-1])
+    assert rb["n"] == rep.frames and rb["rewards"] == 3.0
+    np.testing.assert_array_equal(np.asarray(rb["actions"], np.float32), actions)
+    assert rb["complementary_info"] == ["discrete_penalty"]
     stats = import_dataset(tmp_path / "demos", tmp_path / "imported", "panda_pick_cube").stats
     assert stats["episodes"] == 3 and stats["success_rate"] == 1.0
     tr = load_transitions(tmp_path / "imported", "panda_pick_cube")
