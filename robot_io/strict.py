@@ -1,5 +1,6 @@
 """The base of every configuration model: pydantic's lax mode takes ``true`` for ``1`` (a
-number field given a boolean); a job's configuration refuses it, naming the field."""
+number field given a boolean) and ``0.0`` for ``false`` (a boolean field given a number); a
+job's configuration refuses both, naming the field."""
 
 from __future__ import annotations
 
@@ -18,6 +19,16 @@ def _numeric(ann) -> bool:
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(ann) if a is not type(None)]
         return bool(args) and all(_numeric(a) for a in args)
+    return False
+
+
+def _boolean(ann) -> bool:
+    """``bool`` or ``bool | None``."""
+    if ann is bool:
+        return True
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(ann) if a is not type(None)]
+        return args == [bool]
     return False
 
 
@@ -44,4 +55,6 @@ class Config(BaseModel):
                 )
                 if bad:
                     raise ValueError(f"{name}: numbers are expected, not booleans")
+                if v is not None and not isinstance(v, bool) and _boolean(f.annotation):
+                    raise ValueError(f"{name}: true or false is expected, not {v!r}")
         return data

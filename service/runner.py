@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from learners.config import JobConfig
-from learners.evaluation import EvalMerge, EvalRow, eval_parts, steps_to_threshold
+from learners.evaluation import EvalMerge, EvalRow, steps_to_threshold
 from learners.learner import per_actor
 from learners.metrics import MetricsLog
 from robot_io import cpus
@@ -36,23 +36,16 @@ from robot_io.auth import JobAuth
 from robot_io.link import Inbox, Keys, free_port, from_index_key, open_router
 from robot_io.liveness import DIE_WITH_PARENT, LivenessMonitor
 from robot_io.messages import Metrics
+from service.gate import MetricsGate
 from service.robots import ROBOT_ROLES, RobotBook, split
 from service.roles import COMMAND, placement, placement_note, role_commands, write_atomic
 
 METRIC_ROLES = ("actor", "learner", "human")
 """The roles whose metrics rows the runner writes to metrics.jsonl."""
-STEP_SLACK = 100
-"""A metrics row's step is believed up to this many times the job's budget (a simulated
-human counts evaluation observations too); beyond, it is dropped as absurd."""
 
 
 def new_job_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
-
-
-MAX_HELD_EVALS = 64
-"""Evaluations the runner holds for the learner's heartbeat to confirm their weights version
-(more are judged at once: a flood of rows naming versions never sent cannot grow memory)."""
 
 
 @dataclass
@@ -121,7 +114,6 @@ class JobRunner:
         self.evals: list[dict] = []
         self.last_heartbeats: dict[str, dict] = {}
         self._max_version = 0
-        self._held_evals: list[Metrics] = []  # of versions the heartbeats do not show yet
         self.book = RobotBook(spec.num_actors, spec.robots_here, self.event)
         self.eval_merge = EvalMerge()
 
@@ -208,6 +200,7 @@ class JobRunner:
         # one inbox per role's key: a row's role is the key it came on (the link's access
         # control lets only that role put there), not what its sender wrote in it
         self.metrics_counters: Counter = Counter()
+        self.gate = MetricsGate(self.spec, self._published, self.metrics_counters)
         self.metrics_in = {
             role: Inbox(
                 self.router,
@@ -268,42 +261,6 @@ class JobRunner:
             (self.dir / "pids.json").unlink(missing_ok=True)
         return RunResult(reason is None, reason, summary)
 
-    def _accept(self, m: Metrics, final: bool = False) -> bool:
-        """Whether a metrics row is believable; the others are dropped and counted
-        (``dropped.metrics.<why>``) and never reach metrics.jsonl or the job's evaluations.
-        An evaluation of a weights version the learner's heartbeats do not show yet is held
-        (``_held_evals``) and judged again at the next drain; ``final``: at the job's end,
-        after the last heartbeats, when it is judged for good."""
-        why = None
-        if not 0 <= m.step <= STEP_SLACK * self.spec.steps * self.spec.num_actors:
-            why = "step"
-        elif not 0 <= m.index < self.spec.num_actors:
-            why = "index"
-        elif m.row == "eval" and m.role == "actor":
-            row = EvalRow.check(m.values)
-            if row is None:
-                why = "eval"  # not an evaluation
-            elif (
-                row.policy_version > self._published()
-                and not final
-                and (len(self._held_evals) < MAX_HELD_EVALS)
-            ):
-                # a version newer than the learner's last heartbeat said it sent: a fast
-                # evaluation can come before that heartbeat; held until it does
-                self._held_evals.append(m)
-                return False
-            elif row.policy_version > self._published():
-                why = "eval"  # of a version the learner never sent
-            elif row.parts != eval_parts(
-                self.spec.eval.final_episodes if row.final else self.spec.eval.episodes,
-                self.spec.num_actors,
-            ):
-                why = "eval"  # not split over this job's robots
-        if why is not None:
-            self.metrics_counters["dropped"] += 1
-            self.metrics_counters[f"dropped.metrics.{why}"] += 1
-        return why is None
-
     def _published(self) -> int:
         """The newest weights version the job's learner says (in its heartbeats) it sent."""
         self._note_heartbeats()
@@ -312,14 +269,12 @@ class JobRunner:
         return self._max_version
 
     def _drain_metrics(self, bar, final: bool = False) -> None:
-        held, self._held_evals = self._held_evals, []
-        for m in held:
-            if self._accept(m, final):
-                self._take_metrics(m, bar)
+        for m in self.gate.release(final):
+            self._take_metrics(m, bar)
         for role, inbox in self.metrics_in.items():
             for m in inbox.drain():
                 m.role = role
-                if self._accept(m, final):
+                if self.gate.accept(m, final):
                     self._take_metrics(m, bar)
 
     def _take_metrics(self, m: Metrics, bar) -> None:

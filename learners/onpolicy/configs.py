@@ -16,7 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
+
+from robot_io.strict import Config
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,7 @@ class Schedule:
     minibatches: int = 1
 
 
-class OnPolicyConfig(BaseModel):
+class OnPolicyConfig(Config):
     """What every on-policy variant shares: the networks, the optimizer and the loss weights."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
@@ -157,7 +159,7 @@ class A2CConfig(OnPolicyConfig):
         return Schedule(self.n_envs, self.n_steps, None, 1, 1)
 
 
-class RobotOnPolicy(BaseModel):
+class RobotOnPolicy(Config):
     """What an on-policy learner of a job on a robot task (:class:`RobotPPOConfig`,
     :class:`RobotA2CConfig`) adds to its algorithm's settings: a tanh-Gaussian policy over the
     task's continuous actions, and one rollout per policy version. Over the link every robot

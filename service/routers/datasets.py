@@ -46,8 +46,12 @@ def _import(request: Request, src: Path, task: str, name: str, mapping, move=Fal
 def register(body: DatasetIn, request: Request) -> DatasetOut:
     """Import a dataset from a path on the server: validated, then copied into the data
     directory (a mapping rewrites it with the task's own features)."""
-    path = Path(body.path).expanduser().resolve()
-    if not path.is_dir():
+    try:  # "~user" of no such user, a NUL byte, a loop of links: not a path here
+        path = Path(body.path).expanduser().resolve()
+        is_dir = path.is_dir()
+    except (RuntimeError, ValueError, OSError) as e:
+        raise HTTPException(404, f"path: {body.path!r} is not a directory here ({e})") from None
+    if not is_dir:
         raise HTTPException(404, f"path: {path} is not a directory on the server")
     return _import(request, path, body.task, body.name or path.name, body.mapping)
 

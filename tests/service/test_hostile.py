@@ -160,46 +160,33 @@ def test_a_live_job_survives_hostile_schema_valid_messages_on_every_key(lift_dem
     assert hb["learner/0"]["transitions"] == 400 and result.summary["lost_transitions"] == 0
 
 
-def test_an_evaluation_faster_than_the_learners_heartbeat_is_held_then_judged(
-    tmp_path, monkeypatch
-):
+def test_an_evaluation_faster_than_the_learners_heartbeat_is_held_then_judged():
     """An actor's evaluation of the weights the learner has just sent can arrive before the
     learner's next heartbeat says it sent them (a fast env: 2 episodes of Pendulum in 0.3 s):
-    the runner holds it until a heartbeat shows that version, and drops (and counts) at the
-    job's end only a row whose version the learner never sent."""
+    the runner's gate holds it until a heartbeat shows that version, and drops (and counts)
+    at the job's end only a row whose version the learner never sent."""
     from collections import Counter
 
     from learners.config import JobConfig
     from robot_io.messages import Metrics
-    from service.runner import JobRunner
+    from service.gate import MAX_HELD_EVALS, MetricsGate
 
     spec = JobConfig(task="lift", steps=100, eval={"every": 0, "episodes": 0, "final_episodes": 2})
-    runner = JobRunner("held", spec, tmp_path / "run", progress=False)
-    monkeypatch.setattr(runner, "_note_heartbeats", lambda: None)  # heartbeats set by hand
-    taken = []
-    monkeypatch.setattr(runner, "_take_metrics", lambda m, bar: taken.append(m))
+    published, counters = [3], Counter()
+    gate = MetricsGate(spec, lambda: published[0], counters)
 
     def row(version):
         values = {"success_rate": 1.0, "mean_return": 1.0, "mean_length": 10.0, "episodes": 2,
                   "policy_version": version, "final": True, "parts": 1}  # fmt: skip
         return Metrics(role="actor", index=0, row="eval", step=100, values=values)
 
-    class Inbox:
-        def __init__(self):
-            self.rows = [row(4), row(99)]
-
-        def drain(self):
-            out, self.rows = self.rows, []
-            return out
-
-    runner.metrics_in, runner.metrics_counters = {"actor": Inbox()}, Counter()
-    runner.last_heartbeats["learner/0"] = {"counters": {"version": 3}}
-    runner._drain_metrics(None)
-    assert taken == [] and len(runner._held_evals) == 2
-    runner.last_heartbeats["learner/0"] = {"counters": {"version": 4}}
-    runner._drain_metrics(None)
-    assert [m.values["policy_version"] for m in taken] == [4]
-    assert runner.metrics_counters["dropped"] == 0
-    runner._drain_metrics(None, final=True)
-    assert len(taken) == 1 and runner._held_evals == []
-    assert runner.metrics_counters["dropped.metrics.eval"] == 1
+    assert not gate.accept(row(4)) and not gate.accept(row(99)) and len(gate.held) == 2
+    assert gate.accept(row(3)) and counters["dropped"] == 0  # a version it has sent
+    published[0] = 4  # the learner's heartbeat caught up
+    assert [m.values["policy_version"] for m in gate.release()] == [4]
+    assert counters["dropped"] == 0 and len(gate.held) == 1
+    assert gate.release(final=True) == [] and gate.held == []
+    assert counters["dropped.metrics.eval"] == 1
+    for _ in range(MAX_HELD_EVALS + 10):  # a flood of rows of versions never sent
+        gate.accept(row(10**6))
+    assert len(gate.held) == MAX_HELD_EVALS and counters["dropped.metrics.eval"] == 11
