@@ -27,6 +27,7 @@ from learners.config import JobConfig
 from learners.core import PRETRAIN_LOG_EVERY, JobCore, load_demos
 from learners.networks import OBS_SCALE_FLOOR, set_obs_norm
 from learners.onpolicy.algos import OnPolicy
+from learners.onpolicy.returns import discounted_returns
 from learners.onpolicy.rollout import RolloutBatch
 from learners.onpolicy.train import LEARNERS, Episodes
 
@@ -245,11 +246,8 @@ class OnPolicyCore(JobCore):
 
 def demo_returns(reward, done, episode, gamma: float) -> np.ndarray:
     """Each demo step's discounted return to its episode's end (``done``, or the last step
-    of its episode in the dataset: a truncated demo bootstraps nothing)."""
-    reward, done, episode = np.asarray(reward), np.asarray(done) > 0, np.asarray(episode)
-    out, g = np.zeros(len(reward)), 0.0
-    for t in range(len(reward) - 1, -1, -1):
-        last = t == len(reward) - 1 or episode[t + 1] != episode[t] or done[t]
-        g = reward[t] + (0.0 if last else gamma * g)
-        out[t] = g
-    return out
+    of its episode in the dataset: a truncated demo bootstraps nothing): the reward-to-go of
+    :func:`learners.onpolicy.returns.discounted_returns` with nothing to bootstrap from."""
+    reward, episode = np.asarray(reward, np.float64), np.asarray(episode)
+    ends = (np.asarray(done) > 0) | np.append(episode[1:] != episode[:-1], True)
+    return discounted_returns(reward, np.zeros_like(reward), ends, gamma)
