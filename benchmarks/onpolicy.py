@@ -15,7 +15,9 @@ wall-clock) and ``curves.png``; with ``--speed-rounds``, the side-by-side PPO sp
 
 The per-step variants (Q actor-critic per step, TD(lambda), Konda-Tsitsiklis) update after
 every env step of one env: a few hundred env steps/s here, so LunarLander's 1M steps take
-about an hour a run; ``--steps`` and ``--methods`` cut the table down.
+about an hour a run; ``--steps`` and ``--methods`` cut the table down. Resumable: a run
+whose ``result.json`` exists is read back, not run again, so the table can be built over
+several invocations (one env or a few seeds at a time) and then written whole.
 """
 
 from __future__ import annotations
@@ -98,6 +100,11 @@ def _run(job: dict) -> dict:
     from benchmarks.onpolicy_peers import SB3_ALGOS, sb3_train
     from learners.onpolicy.train import train
 
+    done = Path(job["dir"]) / "result.json"
+    if done.exists():  # finished by an earlier invocation with the same budget: not rerun
+        s = json.loads(done.read_text())
+        if s.get("budget") == job["steps"]:
+            return s
     cfg = method_config(job["name"], job["env"])
     kw = {"eval_every": job["eval_every"], "eval_episodes": job["eval_episodes"],
           "final_episodes": job["final_episodes"]}  # fmt: skip
@@ -108,7 +115,14 @@ def _run(job: dict) -> dict:
         (Path(job["dir"]) / "summary.json").write_text(json.dumps(s, indent=2))
     else:
         s = train(cfg, job["env"], job["steps"], job["seed"], out_dir=job["dir"], **kw)
-    s = {**s, "name": job["name"], "dir": job["dir"], "wall_s": time.time() - t}
+    s = {
+        **s,
+        "name": job["name"],
+        "dir": job["dir"],
+        "wall_s": time.time() - t,
+        "budget": job["steps"],
+    }
+    done.write_text(json.dumps(s, indent=2))
     print(f"[{time.strftime('%H:%M:%S')}] {job['env']} {job['name']} seed {job['seed']}: "
           f"greedy {s['final'].get('greedy_mean', float('nan')):.1f} sampled "
           f"{s['final'].get('sampled_mean', float('nan')):.1f} ({s['wall_s']:.0f}s)",
