@@ -45,7 +45,12 @@ METHODS: dict[str, tuple[str, dict]] = {
         "qac",
         {"form": "step", "baseline": False, "normalize_advantage": False, "actor_lr": 1e-4},
     ),
-    "qac per episode": ("qac", {"baseline": False, "normalize_advantage": False}),
+    # weighted by Q itself (all positive on CartPole), 1e-3 collapsed onto one action (greedy
+    # 9.4-50 at 100k, 5 seeds); 3e-4 71, 1e-4 317 and still climbing (seed 0)
+    "qac per episode": (
+        "qac",
+        {"baseline": False, "normalize_advantage": False, "actor_lr": 1e-4},
+    ),
     "qac per episode normalised": ("qac", {"baseline": False, "normalize_advantage": True}),
     "qac per episode + baseline": ("qac", {"baseline": True, "normalize_advantage": True}),
     "td(lambda) actor-critic": ("td_lambda_ac", {}),
