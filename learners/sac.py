@@ -8,6 +8,7 @@ the learning state (critics, targets, temperature); each loss term is a small na
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
@@ -81,6 +82,12 @@ class SACConfig(Config):
     """Offline updates on the demos before any env step: the critics learn TD on the demos
     while the actor is behaviour-cloned (the BC-initialised actor of IBRL, Hu et al. 2023).
     0 disables."""
+    prior_anchor: float = Field(0.0, ge=0, le=100)
+    """Weight of a pull toward the pre-trained policy on the online rows: ``prior_anchor *
+    |pi(s) - pi_0(s)|^2``, pi_0 the behaviour-cloned actor frozen at the end of
+    ``pretrain_steps``, the mean actions compared (the BC term anchors only the offline
+    rows, so the states the policy reaches off the demos have no pull at all). 0 disables;
+    no effect without pre-training."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
     """Learning rate of the actor's behaviour-cloning pre-training (BCConfig.lr), with an
     optimizer of its own so the RL phase starts with fresh Adam moments."""
@@ -156,11 +163,22 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
     q = sac.critic(batch.obs, action, params).mean(dim=0)
     entropy_term = (sac.temperature.detach() * logp).mean()
+    anchor = prior_anchor(sac, batch.obs[k:], det[k:])
     if sac.cfg.bc_alpha > 0 and k > 0:
         bc = bc_mse(det[:k], batch.action[:k])
         lam = sac.cfg.bc_alpha / (q.abs().mean().detach() + 1e-6)
-        return entropy_term - lam * q.mean() + bc, logp, bc
-    return entropy_term - q.mean(), logp, torch.zeros(())
+        return entropy_term - lam * q.mean() + bc + anchor, logp, bc
+    return entropy_term - q.mean() + anchor, logp, torch.zeros(())
+
+
+def prior_anchor(sac: SAC, obs: Tensor, det: Tensor) -> Tensor:
+    """``prior_anchor`` times the mean squared distance of the actor's mean actions ``det``
+    from the frozen pre-trained actor's on the (online) rows ``obs``; 0 without a prior."""
+    if sac.prior is None or not sac.cfg.prior_anchor or not len(obs):
+        return torch.zeros((), device=det.device)
+    with torch.no_grad():
+        target = sac.prior(obs)
+    return sac.cfg.prior_anchor * (det - target).square().sum(-1).mean()
 
 
 def temperature_loss(sac: SAC, logp: Tensor) -> tuple[Tensor, Tensor]:
@@ -237,10 +255,18 @@ class SAC:
             [self.log_alpha], lr=cfg.temperature_lr, fused=fused
         )
         self._pretrain_opt: torch.optim.Optimizer | None = None
+        self.prior: TanhGaussianActor | None = None
+        """The actor frozen after pre-training, for ``prior_anchor`` (:meth:`freeze_prior`)."""
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self._actor_params = list(self.actor.parameters())
         self.num_updates = 0
+
+    def freeze_prior(self) -> None:
+        """Keep a frozen copy of the actor as it is now (after pre-training) as the prior
+        ``prior_anchor`` pulls toward; nothing when the anchor is off."""
+        if self.cfg.prior_anchor > 0:
+            self.prior = copy.deepcopy(self.actor).requires_grad_(False).eval()
 
     def networks(self) -> list[torch.nn.Module]:
         """Actor, critics, target critics: what holds an ObsNorm."""
@@ -361,6 +387,7 @@ class SAC:
                 "critic_opt": self.critic_opt.state_dict(),
                 "temperature_opt": self.temperature_opt.state_dict(),
                 "num_updates": self.num_updates,
+                "prior": None if self.prior is None else self.prior.state_dict(),
                 "config": self.cfg.model_dump(mode="json"),
                 "obs_dim": self.obs_dim,
                 "action_dim": self.action_dim,
@@ -378,6 +405,9 @@ class SAC:
         self.critic_opt.load_state_dict(ts["critic_opt"])
         self.temperature_opt.load_state_dict(ts["temperature_opt"])
         self.num_updates = ts["num_updates"]
+        if ts.get("prior") is not None:
+            self.prior = copy.deepcopy(self.actor).requires_grad_(False).eval()
+            self.prior.load_state_dict(ts["prior"])
 
 
 @torch.no_grad()
