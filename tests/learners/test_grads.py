@@ -106,7 +106,7 @@ def test_the_prior_anchor_gradients_match_autograd(num_offline):
     sac.prior = None
     torch.manual_seed(7)
     without, _, _ = actor_loss(sac, batch)
-    assert float(loss - without) > 1e-4  # the anchor adds to the loss
+    assert float(loss - without.detach()) > 1e-4  # the anchor adds to the loss
 
 
 def test_explicit_and_autograd_updates_agree_over_many_steps():
