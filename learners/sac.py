@@ -266,7 +266,10 @@ class SAC:
         """Keep a frozen copy of the actor as it is now (after pre-training) as the prior
         ``prior_anchor`` pulls toward; nothing when the anchor is off."""
         if self.cfg.prior_anchor > 0:
-            self.prior = copy.deepcopy(self.actor).requires_grad_(False).eval()
+            self.prior = self._frozen_actor()
+
+    def _frozen_actor(self) -> TanhGaussianActor:
+        return copy.deepcopy(self.actor).requires_grad_(False).eval()
 
     def networks(self) -> list[torch.nn.Module]:
         """Actor, critics, target critics: what holds an ObsNorm."""
@@ -406,7 +409,7 @@ class SAC:
         self.temperature_opt.load_state_dict(ts["temperature_opt"])
         self.num_updates = ts["num_updates"]
         if ts.get("prior") is not None:
-            self.prior = copy.deepcopy(self.actor).requires_grad_(False).eval()
+            self.prior = self._frozen_actor()
             self.prior.load_state_dict(ts["prior"])
 
 
