@@ -3,6 +3,7 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
 
     .venv/bin/python -m benchmarks.table --out runs/table [--tasks lift stack pick_place_can]
         [--seeds 0 1 2] [--methods bc sac sac+human] [--url http://127.0.0.1:8000]
+        [--variant NAME --learner '{"prior_anchor": 1.0}']
 
 - The SAC rows are jobs submitted to a running ``hilserve serve`` over REST (one is started
   on a free port unless ``--url`` names one): robot, actor, learner, recorder and simulated
@@ -16,6 +17,9 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
   env steps to the first evaluation >= 90% after which none falls below 80%, wall-clock, and
   for the human rows the human's share of steps in the first and last 10% of training and
   its total steps. ``hilserve logs verify`` re-simulates one job's log per task.
+- An ablation is a variant: ``--variant NAME --learner JSON`` merges the JSON into the SAC
+  rows' ``learner`` section and names the runs ``<task>_<method>@NAME_s<seed>``, reported as
+  rows of their own beside the defaults.
 - Writes ``OUT/results.json``, ``docs/RESULTS.md`` (``--doc``) and a PNG of the curves per
   task (``docs/img/results_<task>.png``).
 """
@@ -125,6 +129,8 @@ def job_config(task: str, method: str, seed: int, datasets: list[str], args) -> 
                     "final_episodes": args.episodes}}  # fmt: skip
     if method == "sac+human":
         doc["interventions"] = "scripted"
+    if getattr(args, "learner", None):
+        doc["learner"] = dict(args.learner)
     return doc
 
 
@@ -223,6 +229,7 @@ def summarise_run(task: str, method: str, seed: int, raw: dict, args) -> dict:
         "curve": [(e["step"], e["success_rate"]) for e in evals],
         "wall_s": raw["wall_s"], "job": raw.get("job"), "logs": raw.get("logs"),
         "lost_transitions": raw.get("lost_transitions"),
+        "variant": getattr(args, "variant", None), "learner": getattr(args, "learner", None),
     }  # fmt: skip
     if method == "sac+human":
         out |= human_effort(raw["rows"], args.steps or BUDGET[task])
@@ -258,7 +265,14 @@ def main() -> None:
     ap.add_argument("--url", default=None, help="a running service (default: start one)")
     ap.add_argument("--doc", type=Path, default=None, help="write the table here (RESULTS.md)")
     ap.add_argument("--img", type=Path, default=None, help="directory of the curve PNGs")
+    ap.add_argument("--variant", default=None, help="name of an ablation (with --learner)")
+    ap.add_argument("--learner", type=json.loads, default=None,
+                    help="JSON merged into the SAC rows' learner section (needs --variant)")  # fmt: skip
     args = ap.parse_args()
+    if (args.variant is None) != (args.learner is None):
+        ap.error("--variant and --learner go together")
+    if args.variant is not None and not args.variant.replace("-", "").replace("_", "").isalnum():
+        ap.error("--variant: letters, digits, - and _ only")
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -271,7 +285,12 @@ def main() -> None:
             ds_id = None
             for seed in args.seeds:
                 for method in args.methods:
-                    run_dir = out / "runs" / f"{task}_{method}_s{seed}"
+                    name = (
+                        method
+                        if args.variant is None or method == "bc"
+                        else (f"{method}@{args.variant}")
+                    )
+                    run_dir = out / "runs" / f"{task}_{name}_s{seed}"
                     run_dir.mkdir(parents=True, exist_ok=True)
                     done = run_dir / "result.json"
                     if done.exists():

@@ -25,13 +25,29 @@ def _steps(xs: list[int | None]) -> str:
     return f"{len(reached)}/{len(xs)} reached ({per})"
 
 
+def _json(d: dict | None) -> str:
+    import json
+
+    return json.dumps(d or {}, separators=(", ", ": "))
+
+
+def _groups(runs: list[dict]) -> list[list[dict]]:
+    """A task's runs grouped by (method, variant): BC, then each SAC method with its
+    defaults before its variants."""
+    order = {"bc": 0, "sac": 1, "sac+human": 2}
+    keys = sorted({(r["method"], r.get("variant") or "") for r in runs},
+                  key=lambda k: (order[k[0]], k[1]))  # fmt: skip
+    return [[r for r in runs if (r["method"], r.get("variant") or "") == k] for k in keys]
+
+
 def row(runs: list[dict]) -> list[str]:
     """One table row from a method's seeds: medians with the per-seed figures beside them."""
     finals = [r["final"]["success_rate"] for r in runs]
     cycles = [r["final"]["cycle_time_s"] for r in runs]
     method = runs[0]["method"]
+    variant = runs[0].get("variant")
     cells = [
-        LABELS[method],
+        LABELS[method] + (f" [{variant}: `{_json(runs[0]['learner'])}`]" if variant else ""),
         f"**{_pct(_med(finals))}** ({', '.join(_pct(f) for f in finals)})",
         f"{_pct(_med([r['step0'] for r in runs]))}",
         "-" if _med(cycles) is None else f"{_med(cycles):.2f}",
@@ -63,12 +79,17 @@ def plot_task(task: str, runs: list[dict], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.6), dpi=110)
-    for method in ("sac", "sac+human"):
-        for k, r in enumerate(x for x in runs if x["method"] == method):
+    colors = iter(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
+    for group in _groups(runs):
+        method, variant = group[0]["method"], group[0].get("variant")
+        if method == "bc":
+            continue
+        color = next(colors, "black")
+        for k, r in enumerate(group):
             steps, succ = zip(*r["curve"], strict=True) if r["curve"] else ((), ())
-            color = "tab:blue" if method == "sac" else "tab:orange"
+            label = LABELS[method] + (f" [{variant}]" if variant else "")
             ax.plot(steps, succ, color=color, alpha=0.8, marker=".",
-                    label=LABELS[method] if k == 0 else None)  # fmt: skip
+                    label=label if k == 0 else None)  # fmt: skip
     bc = [r["final"]["success_rate"] for r in runs if r["method"] == "bc"]
     if bc:
         ax.axhline(statistics.median(bc), color="grey", ls=":", label="BC (median, fresh seeds)")
@@ -107,10 +128,8 @@ def write_report(
         runs = [r for r in results if r["task"] == task]
         seeds = sorted({r["seed"] for r in runs})
         lines += [f"## {task}", "", f"Seeds {', '.join(map(str, seeds))}.", "", HEADER]
-        for method in ("bc", "sac", "sac+human"):
-            m = [r for r in runs if r["method"] == method]
-            if m:
-                lines.append("| " + " | ".join(row(m)) + " |")
+        for group in _groups(runs):
+            lines.append("| " + " | ".join(row(group)) + " |")
         png = plot_task(task, runs, img_dir)
         lines += ["", f"![{task} curves]({os.path.relpath(png, doc_dir or img_dir)})", ""]
         if task in verified:
