@@ -199,6 +199,18 @@ class JobConfig(Config):
                              "gym:<gymnasium env id>")  # fmt: skip
         return v
 
+    @field_validator("learner")
+    @classmethod
+    def _gripper(cls, v, info: ValidationInfo):
+        """A grasp critic drives the task's gripper: its last action."""
+        task = info.data.get("task")
+        if getattr(v, "gripper_critic", False) and task is not None:
+            names = get_task(task).action_names
+            if names[-1] != "gripper":
+                raise ValueError(f"gripper_critic: task {task!r} has no gripper as its last "
+                                 f"action (its actions: {', '.join(names)})")  # fmt: skip
+        return v
+
     @field_validator("interventions")
     @classmethod
     def _supervisable(cls, v: str, info: ValidationInfo) -> str:

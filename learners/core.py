@@ -114,7 +114,9 @@ class JobCore:
 
     @property
     def actor(self) -> torch.nn.Module:
-        return self.algo.actor
+        """What acts, is published and exported: the algorithm's ``policy`` where it has one
+        (SAC with a grasp critic: the actor and the grasp critic), else its actor."""
+        return getattr(self.algo, "policy", self.algo.actor)
 
     @property
     def step(self) -> int:

@@ -22,7 +22,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from learners.networks import TanhGaussianActor, build_actor, squashed_log_std
+from learners.networks import (
+    GRIPPER_COMMANDS,
+    HybridActor,
+    TanhGaussianActor,
+    build_actor,
+    squashed_log_std,
+)
 from learners.onpolicy.heads import TanhGaussianHead
 from learners.onpolicy.heads import build_policy as build_head
 
@@ -35,30 +41,24 @@ def _view(t: torch.Tensor) -> np.ndarray:
 
 
 def supports(actor: nn.Module) -> bool:
-    """A tanh-Gaussian actor (SAC's or PPO's) whose tensors are fp32 on the CPU."""
-    if type(actor) not in (TanhGaussianActor, TanhGaussianHead):
+    """A tanh-Gaussian actor (SAC's, with or without a grasp critic, or PPO's) whose tensors
+    are fp32 on the CPU."""
+    if type(actor) not in (TanhGaussianActor, HybridActor, TanhGaussianHead):
         return False
     return all(
         t.device.type == "cpu" and t.dtype == torch.float32 for t in actor.state_dict().values()
     )
 
 
-class NumpyActor:
-    """``act(obs, deterministic)`` of a :class:`TanhGaussianActor`, in numpy.
+class _NumpyMLP:
+    """A module's ``net(obs_norm(obs))`` (Linear, LayerNorm and ReLU layers) at batch 1, in
+    numpy, on views of its tensors."""
 
-    The deterministic action is ``tanh(mean)``, as ``TanhGaussianActor.act``; a sample is
-    ``tanh(mean + std * eps)`` with ``eps`` drawn from ``rng``, a numpy Generator (torch's
-    ``act`` draws from torch's RNG instead). It holds views of the module's tensors, so a
-    change to them in place shows through.
-    """
-
-    def __init__(self, actor: TanhGaussianActor, rng: np.random.Generator | None = None):
-        self.action_dim = actor.action_dim
-        self.rng = rng if rng is not None else np.random.default_rng()
-        self.loc, self.scale = _view(actor.obs_norm.loc), _view(actor.obs_norm.scale)
+    def __init__(self, module: nn.Module):
+        self.loc, self.scale = _view(module.obs_norm.loc), _view(module.obs_norm.scale)
         # (kind, arrays): "linear" (weight (out, in), bias), "ln" (weight, bias, eps), "relu"
         self.layers: list[tuple] = []
-        for m in actor.net:
+        for m in module.net:
             if isinstance(m, nn.Linear):
                 self.layers.append(("linear", _view(m.weight), _view(m.bias)))
             elif isinstance(m, nn.LayerNorm):
@@ -66,9 +66,9 @@ class NumpyActor:
             elif isinstance(m, nn.ReLU):
                 self.layers.append(("relu",))
             else:
-                raise TypeError(f"NumpyActor: no numpy form for {type(m).__name__}")
+                raise TypeError(f"no numpy form for {type(m).__name__}")
 
-    def _out(self, obs) -> np.ndarray:
+    def __call__(self, obs) -> np.ndarray:
         x = (np.asarray(obs, dtype=np.float32) - self.loc) / self.scale
         for layer in self.layers:
             kind = layer[0]
@@ -84,6 +84,24 @@ class NumpyActor:
                 x += b
         return x
 
+
+class NumpyActor:
+    """``act(obs, deterministic)`` of a :class:`TanhGaussianActor`, in numpy.
+
+    The deterministic action is ``tanh(mean)``, as ``TanhGaussianActor.act``; a sample is
+    ``tanh(mean + std * eps)`` with ``eps`` drawn from ``rng``, a numpy Generator (torch's
+    ``act`` draws from torch's RNG instead). It holds views of the module's tensors, so a
+    change to them in place shows through.
+    """
+
+    def __init__(self, actor: TanhGaussianActor, rng: np.random.Generator | None = None):
+        self.action_dim = actor.action_dim
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.mlp = _NumpyMLP(actor)
+
+    def _out(self, obs) -> np.ndarray:
+        return self.mlp(obs)
+
     def mean_std(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """The pre-tanh Gaussian's mean and std (as ``TanhGaussianActor.dist_params``)."""
         out = self._out(obs)
@@ -96,6 +114,21 @@ class NumpyActor:
         mean, std = self.mean_std(obs)
         eps = self.rng.standard_normal(self.action_dim, dtype=np.float32)
         return np.tanh(mean + std * eps)
+
+
+class NumpyHybridActor:
+    """``act(obs, deterministic)`` of a :class:`~learners.networks.HybridActor`, in numpy:
+    the arm as :class:`NumpyActor`, the gripper the grasp critic's greedy command."""
+
+    def __init__(self, actor: HybridActor, rng: np.random.Generator | None = None):
+        self.action_dim = actor.action_dim
+        self.arm = NumpyActor(actor.arm, rng)
+        self.grasp = _NumpyMLP(actor.grasp)
+        self.commands = np.asarray(GRIPPER_COMMANDS, dtype=np.float32)
+
+    def act(self, obs, deterministic: bool = True) -> np.ndarray:
+        g = self.commands[int(np.argmax(self.grasp(obs)))]
+        return np.append(self.arm.act(obs, deterministic), g).astype(np.float32)
 
 
 class NumpyGaussianHead:
@@ -145,14 +178,14 @@ def fast_policy(actor: nn.Module, rng: np.random.Generator | None = None):
     itself. Either has ``act(obs, deterministic)``."""
     if not supports(actor):
         return actor
-    numpy_form = NumpyGaussianHead if type(actor) is TanhGaussianHead else NumpyActor
-    return numpy_form(actor, rng)
+    numpy_form = {TanhGaussianHead: NumpyGaussianHead, HybridActor: NumpyHybridActor}
+    return numpy_form.get(type(actor), NumpyActor)(actor, rng)
 
 
 def build_policy(config: dict) -> nn.Module:
     """An (untrained) policy of the shape ``config`` (a policy's ``config()``) describes,
     whichever learner made it: SAC's actor or an on-policy head."""
-    if config.get("kind", "tanh_gaussian") == "tanh_gaussian":
+    if config.get("kind", "tanh_gaussian") in ("tanh_gaussian", "hybrid_gripper"):
         return build_actor(config)
     return build_head(config)
 

@@ -160,10 +160,81 @@ class TanhGaussianActor(nn.Module):
         }
 
 
-def build_actor(config: dict) -> TanhGaussianActor:
+GRIPPER_COMMANDS = (-1.0, 0.0, 1.0)
+"""The discrete gripper commands of :class:`GraspCritic`, by index: open, hold, close. A
+robosuite gripper moves by ``sign(a)`` a step (``PandaGripper.format_action``), so these
+three are every command it distinguishes."""
+
+
+def gripper_index(a: Tensor) -> Tensor:
+    """The :data:`GRIPPER_COMMANDS` index of continuous gripper commands: ``sign(a) + 1``, as
+    the robosuite gripper reads them (HIL-SERL rounds; its commands are already -1, 0, 1)."""
+    return (torch.sign(a) + 1).long()
+
+
+class GraspCritic(nn.Module):
+    """Q(s, g) for the three gripper commands (HIL-SERL's grasp critic, a DQN head): the
+    gripper acts by ``argmax_g Q(s, g)``, apart from the continuous actor.
+
+    Args:
+        obs_dim: observation size.
+        hidden: hidden layer sizes.
+        layer_norm: LayerNorm after each hidden layer (as the critics).
+    """
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int] = (256, 256), layer_norm: bool = True):
+        super().__init__()
+        self.obs_dim, self.hidden, self.layer_norm = obs_dim, tuple(hidden), layer_norm
+        self.obs_norm = ObsNorm(obs_dim)
+        self.net = mlp([obs_dim, *hidden, len(GRIPPER_COMMANDS)], layer_norm)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Q-values, shape (B, 3)."""
+        return self.net(self.obs_norm(obs))
+
+    def command(self, obs: Tensor) -> Tensor:
+        """The greedy gripper command (-1, 0 or 1) per row, shape (B, 1)."""
+        commands = torch.tensor(GRIPPER_COMMANDS, device=obs.device)
+        return commands[self(obs).argmax(-1)].unsqueeze(-1)
+
+
+class HybridActor(nn.Module):
+    """The acting policy of SAC with a grasp critic: the tanh-Gaussian actor moves the arm
+    (every action but the last) and the grasp critic's greedy command drives the gripper
+    (the last), in sampled and deterministic acting alike (HIL-SERL's ``sample_actions``).
+    It holds the two modules themselves, so an optimizer step on either shows through."""
+
+    def __init__(self, arm: TanhGaussianActor, grasp: GraspCritic):
+        super().__init__()
+        self.arm, self.grasp = arm, grasp
+        self.obs_dim, self.action_dim = arm.obs_dim, arm.action_dim + 1
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Deterministic action: tanh(mu(s)) for the arm, the greedy gripper command."""
+        return torch.cat([self.arm(obs), self.grasp.command(obs)], dim=-1)
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True):
+        x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        arm = self.arm(x) if deterministic else self.arm.sample(x)[0]
+        return torch.cat([arm, self.grasp.command(x)], dim=-1)[0].numpy()
+
+    def config(self) -> dict:
+        g = self.grasp
+        return {"kind": "hybrid_gripper", "obs_dim": self.obs_dim, "action_dim": self.action_dim,
+                "arm": self.arm.config(),
+                "grasp": {"hidden": list(g.hidden), "layer_norm": g.layer_norm}}  # fmt: skip
+
+
+def build_actor(config: dict) -> TanhGaussianActor | HybridActor:
     """An (untrained) actor of the shape ``config`` (from ``actor.config()``) describes."""
-    if config.get("kind", "tanh_gaussian") != "tanh_gaussian":
-        raise ValueError(f"unknown actor kind {config.get('kind')!r}")
+    kind = config.get("kind", "tanh_gaussian")
+    if kind == "hybrid_gripper":
+        g = config["grasp"]
+        grasp = GraspCritic(config["obs_dim"], g["hidden"], g["layer_norm"])
+        return HybridActor(build_actor(config["arm"]), grasp)
+    if kind != "tanh_gaussian":
+        raise ValueError(f"unknown actor kind {kind!r}")
     return TanhGaussianActor(
         config["obs_dim"], config["action_dim"], config["hidden"], config["layer_norm"]
     )

@@ -14,13 +14,20 @@ from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
 import torch
+import torch.nn.functional as F
 from pydantic import ConfigDict, Field
 from torch import Tensor
 
 from learners import grads
 from learners.bc import bc_mse
 from learners.buffer import Batch
-from learners.networks import CriticEnsemble, TanhGaussianActor
+from learners.networks import (
+    CriticEnsemble,
+    GraspCritic,
+    HybridActor,
+    TanhGaussianActor,
+    gripper_index,
+)
 from robot_io.strict import Config
 
 
@@ -88,6 +95,19 @@ class SACConfig(Config):
     ``pretrain_steps``, the mean actions compared (the BC term anchors only the offline
     rows, so the states the policy reaches off the demos have no pull at all). 0 disables;
     no effect without pre-training."""
+    gripper_critic: bool = False
+    """HIL-SERL's grasp critic: the gripper (the task's last action) is driven by the greedy
+    command of a DQN over open / hold / close (double-DQN targets on the same reward), the
+    continuous actor and critics see the arm's actions only. The continuous actor's
+    gripper output otherwise sits near 0 after RL and flips sign from step to step (measured
+    on stack: 11-20 flips an episode against BC's 3.4), and a robosuite gripper follows the
+    sign. Needs a task whose last action is named ``gripper``."""
+    gripper_margin: float = Field(0.05, ge=0, le=10)
+    """DQfD's large-margin loss on the offline rows (Hester et al. 2018), ``max_g [Q(s, g) +
+    margin * (g != g_demo)] - Q(s, g_demo)``: the demonstrated (or the human's) command
+    ranks first by this much, so the greedy gripper follows the demos where it has no
+    experience of its own. DQfD uses 0.8 for Atari's Q-values; with 0/1 rewards Q is 0.2-0.3
+    on stack (measured), so 0.05. 0 disables."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
     """Learning rate of the actor's behaviour-cloning pre-training (BCConfig.lr), with an
     optimizer of its own so the RL phase starts with fresh Adam moments."""
@@ -181,6 +201,25 @@ def prior_anchor(sac: SAC, obs: Tensor, det: Tensor) -> Tensor:
     return sac.cfg.prior_anchor * (det - target).square().sum(-1).mean()
 
 
+def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
+    """The grasp critic's double-DQN TD error plus DQfD's margin loss on the offline rows;
+    ``batch`` holds the full actions (the gripper's the last). Returns (loss, TD part)."""
+    idx = gripper_index(batch.action[:, -1]).unsqueeze(-1)
+    with torch.no_grad():
+        best = sac.grasp(batch.next_obs).argmax(-1, keepdim=True)
+        q_next = sac.grasp_target(batch.next_obs).gather(-1, best).squeeze(-1)
+        target = batch.reward + sac.cfg.gamma * (1.0 - batch.done) * q_next
+    q = sac.grasp(batch.obs)
+    taken = q.gather(-1, idx).squeeze(-1)
+    td = (taken - target).square().mean()
+    k, m = batch.num_offline, sac.cfg.gripper_margin
+    if not (k and m):
+        return td, td
+    margins = m * (1.0 - F.one_hot(idx[:k, 0], q.shape[-1]).to(q.dtype))
+    large_margin = ((q[:k] + margins).max(-1).values - taken[:k]).mean()
+    return td + large_margin, td
+
+
 def temperature_loss(sac: SAC, logp: Tensor) -> tuple[Tensor, Tensor]:
     """-log_alpha * (log pi + target entropy), the SAC paper's automatic temperature.
 
@@ -214,6 +253,8 @@ class UpdateStats:
     bc_mse: float
     critic_grad_norm: float
     actor_grad_norm: float
+    grasp_loss: float | None = None
+    """The grasp critic's TD error (``gripper_critic``), else None."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -232,28 +273,45 @@ class SAC:
     def __init__(self, obs_dim: int, action_dim: int, cfg: SACConfig | None = None, device="cpu"):
         self.cfg = cfg = cfg or SACConfig()
         self.obs_dim, self.action_dim = obs_dim, action_dim
+        if cfg.gripper_critic and action_dim < 2:
+            raise ValueError("gripper_critic needs an arm action besides the gripper")
+        # the continuous actor and critics act in every action but a grasp critic's
+        arm_dim = action_dim - 1 if cfg.gripper_critic else action_dim
         self.device = torch.device(device)
-        self.actor = TanhGaussianActor(obs_dim, action_dim, cfg.hidden, cfg.actor_layer_norm).to(
+        self.actor = TanhGaussianActor(obs_dim, arm_dim, cfg.hidden, cfg.actor_layer_norm).to(
             device
         )
         self.critic = CriticEnsemble(
-            obs_dim, action_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
+            obs_dim, arm_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
         ).to(device)
         self.critic_target = CriticEnsemble(
-            obs_dim, action_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
+            obs_dim, arm_dim, cfg.hidden, cfg.num_critics, cfg.layer_norm
         ).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(
             math.log(cfg.init_temperature), device=device, requires_grad=True
         )
-        self.target_entropy = cfg.resolved_target_entropy(action_dim)
+        self.target_entropy = cfg.resolved_target_entropy(arm_dim)
         fused = cfg.fused_adam
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, fused=fused)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=fused)
         self.temperature_opt = torch.optim.Adam(
             [self.log_alpha], lr=cfg.temperature_lr, fused=fused
         )
+        self.grasp: GraspCritic | None = None
+        self.grasp_target: GraspCritic | None = None
+        self.policy: TanhGaussianActor | HybridActor = self.actor
+        """What acts: the actor, or with ``gripper_critic`` the actor and the grasp critic."""
+        if cfg.gripper_critic:
+            self.grasp = GraspCritic(obs_dim, cfg.hidden, cfg.layer_norm).to(device)
+            self.grasp_target = copy.deepcopy(self.grasp).requires_grad_(False)
+            self.grasp_opt = torch.optim.Adam(
+                self.grasp.parameters(), lr=cfg.critic_lr, fused=fused
+            )
+            self._grasp_params = list(self.grasp.parameters())
+            self._grasp_target_params = list(self.grasp_target.parameters())
+            self.policy = HybridActor(self.actor, self.grasp)
         self._pretrain_opt: torch.optim.Optimizer | None = None
         self.prior: TanhGaussianActor | None = None
         """The actor frozen after pre-training, for ``prior_anchor`` (:meth:`freeze_prior`)."""
@@ -272,8 +330,14 @@ class SAC:
         return copy.deepcopy(self.actor).requires_grad_(False).eval()
 
     def networks(self) -> list[torch.nn.Module]:
-        """Actor, critics, target critics: what holds an ObsNorm."""
-        return [self.actor, self.critic, self.critic_target]
+        """Actor, critics, target critics (and grasp critics): what holds an ObsNorm."""
+        grasp = [self.grasp, self.grasp_target] if self.grasp is not None else []
+        return [self.actor, self.critic, self.critic_target, *grasp]
+
+    def _arm(self, batch: Batch) -> Batch:
+        """``batch`` as the continuous actor and critics see it: with a grasp critic, the
+        gripper's action column left out."""
+        return batch._replace(action=batch.action[:, :-1]) if self.grasp is not None else batch
 
     @property
     def temperature(self) -> Tensor:
@@ -307,7 +371,21 @@ class SAC:
     def _explicit(self, bc_only: bool = False) -> bool:
         return self.cfg.explicit_grads and grads.supported(self, bc_only)
 
+    def update_grasp(self, batch: Batch) -> Tensor:
+        """One step of the grasp critic (autograd: a small head) and its target; the TD
+        error."""
+        with self._autocast():
+            loss, td = grasp_loss(self, batch)
+        self.grasp_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self._grasp_params, self.cfg.max_grad_norm)
+        grads.adam_step(self.grasp_opt)
+        polyak_update(self._grasp_params, self._grasp_target_params, self.cfg.tau)
+        return td.detach()
+
     def update_critic(self, batch: Batch, metrics: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+        batch = self._arm(batch)
         if self._explicit():
             with torch.no_grad():
                 with self._autocast():
@@ -329,6 +407,7 @@ class SAC:
             if self._pretrain_opt is None:
                 self._pretrain_opt = torch.optim.Adam(self._actor_params, lr=self.cfg.pretrain_lr)
             opt = self._pretrain_opt
+        batch = self._arm(batch)
         if self._explicit(bc_only):
             with torch.no_grad():
                 loss, logp, bc, gs = grads.actor_grads(self, batch)
@@ -355,9 +434,12 @@ class SAC:
         metrics nobody logs)."""
         draw = batches if callable(batches) else iter(batches).__next__
         n = self.cfg.utd_ratio if callable(batches) else len(batches)
+        g_loss = None
         for _ in range(n):
             batch = draw()
             c_loss, q, c_norm = self.update_critic(batch, metrics)
+            if self.grasp is not None:
+                g_loss = self.update_grasp(batch)
         a_loss = logp = bc = a_norm = t_loss = torch.zeros(())
         if update_actor:
             a_loss, logp, bc, a_norm, t_loss = self.update_actor(batch, bc_only, metrics)
@@ -374,15 +456,23 @@ class SAC:
             bc_mse=float(bc),
             critic_grad_norm=float(c_norm),
             actor_grad_norm=float(a_norm),
+            grasp_loss=None if g_loss is None else float(g_loss),
         )
 
     # -- state for checkpoints --------------------------------------------------------------
     def state_dicts(self) -> dict[str, dict]:
+        grasp = {}
+        if self.grasp is not None:
+            grasp = {
+                "grasp": self.grasp.state_dict(),
+                "grasp_target": self.grasp_target.state_dict(),
+            }
         return {
             "actor": self.actor.state_dict(),
             "critic": {
                 "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(),
+                **grasp,
             },
             "train_state": {
                 "log_alpha": self.log_alpha.detach().clone(),
@@ -391,6 +481,7 @@ class SAC:
                 "temperature_opt": self.temperature_opt.state_dict(),
                 "num_updates": self.num_updates,
                 "prior": None if self.prior is None else self.prior.state_dict(),
+                "grasp_opt": None if self.grasp is None else self.grasp_opt.state_dict(),
                 "config": self.cfg.model_dump(mode="json"),
                 "obs_dim": self.obs_dim,
                 "action_dim": self.action_dim,
@@ -408,6 +499,10 @@ class SAC:
         self.critic_opt.load_state_dict(ts["critic_opt"])
         self.temperature_opt.load_state_dict(ts["temperature_opt"])
         self.num_updates = ts["num_updates"]
+        if self.grasp is not None:
+            self.grasp.load_state_dict(d["critic"]["grasp"])
+            self.grasp_target.load_state_dict(d["critic"]["grasp_target"])
+            self.grasp_opt.load_state_dict(ts["grasp_opt"])
         if ts.get("prior") is not None:
             self.prior = self._frozen_actor()
             self.prior.load_state_dict(ts["prior"])

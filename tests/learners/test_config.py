@@ -50,6 +50,10 @@ def test_defaults_and_a_round_trip(tmp_path):
         ({"eval": {"episodes": 100_000}}, "eval.episodes:"),
         ({"checkpoint_every": 1}, "checkpoint_every:"),
         ({"num_actors": 0}, "num_actors:"),
+        (
+            {"task": "gym:Pendulum-v1", "learner": {"gripper_critic": True}},
+            "learner: Value error, gripper_critic: task 'gym:Pendulum-v1' has no gripper",
+        ),
         ({"num_actors": 9}, "num_actors: Input should be less than or equal to 8"),
         ({"num_actors": 2, "local_robots": 3}, "local_robots: Value error, 3 is more than"),
     ],

@@ -120,3 +120,29 @@ def test_ppo_head_in_numpy_acts_samples_and_follows_updates_as_the_module():
     with torch.no_grad():
         head.net[-1].bias.add_(1.0)  # in place, as an optimizer step
     np.testing.assert_allclose(fast.act(o, True), head.act(o, True), atol=TOL)
+
+
+def test_a_hybrid_actor_in_numpy_acts_as_the_module_and_travels_as_weights():
+    """SAC with a grasp critic acts through :class:`HybridActor`: the numpy form gives the
+    module's arm action and greedy gripper command, and a weights message rebuilds it."""
+    from learners.inference import NumpyHybridActor, load_policy
+    from learners.networks import GraspCritic, HybridActor
+
+    torch.manual_seed(0)
+    grasp = GraspCritic(OBS, (64, 64), layer_norm=True)
+    set_obs_norm([grasp], torch.randn(OBS), torch.rand(OBS) + 0.1)
+    hybrid = HybridActor(_actor(True), grasp).eval()
+    fast = fast_policy(hybrid, np.random.default_rng(2))
+    assert isinstance(fast, NumpyHybridActor)
+    seen = set()
+    for o in _obs(64):
+        a = fast.act(o, deterministic=True)
+        assert a.dtype == np.float32 and a.shape == (ACT + 1,)
+        np.testing.assert_allclose(a, hybrid.act(o, deterministic=True), atol=TOL)
+        assert fast.act(o, deterministic=False)[-1] == a[-1]  # the gripper is greedy in both
+        seen.add(float(a[-1]))
+    assert len(seen) > 1  # the commands differ by state: the head is not constant
+    module = load_policy(_weights(hybrid, 1))
+    assert isinstance(module, HybridActor) and module.config() == hybrid.config()
+    o = _obs(1)[0]
+    np.testing.assert_allclose(module.act(o), hybrid.act(o), atol=TOL)

@@ -219,3 +219,90 @@ def test_the_prior_anchor_holds_the_online_rows_near_the_frozen_actor_and_is_che
     x = torch.randn(5, OBS)
     assert torch.equal(copy_.prior(x), sac.prior(x))
     assert not any(p.requires_grad for p in copy_.prior.parameters())
+
+
+def _gripper_sampler(seed=0, n=600):
+    """Demos whose gripper command is the sign of the first feature (close above 0, open
+    below), the arm's actions random; no reward."""
+    rng = np.random.default_rng(seed)
+    bufs = []
+    for k in range(2):
+        buf = ReplayBuffer(n, OBS, ACT, seed=seed + k)
+        o = rng.normal(size=(n, OBS)).astype(np.float32)
+        a = rng.uniform(-1, 1, (n, ACT)).astype(np.float32)
+        a[:, -1] = np.where(o[:, 0] > 0, 1.0, -1.0) * rng.uniform(0.5, 1.0, n)
+        f32 = np.float32
+        buf.add_batch(
+            Transitions(
+                obs=o, action=a, reward=np.zeros(n, f32), next_obs=o + 0.01,
+                done=np.zeros(n, f32), is_intervention=np.zeros(n, f32),
+                episode_index=np.zeros(n, np.int64),
+            )
+        )  # fmt: skip
+        bufs.append(buf)
+    return MixedSampler(bufs[0], bufs[1], batch_size=64)
+
+
+def test_the_grasp_critic_learns_double_dqn_targets_and_its_margin_ranks_the_demos_first():
+    """With ``gripper_critic`` the continuous actor and critics act in the arm's actions
+    only; the grasp critic's TD target takes the next command from the online head and its
+    value from the target head (double DQN); after BC pre-training with the margin the
+    greedy gripper repeats the demonstrated command on states it has not seen."""
+    from learners.networks import GRIPPER_COMMANDS, HybridActor, gripper_index
+    from learners.sac import grasp_loss
+
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(gripper_critic=True, hidden=(64, 64), critic_lr=1e-3))
+    assert sac.actor.action_dim == ACT - 1 and isinstance(sac.policy, HybridActor)
+    assert sac.target_entropy == -(ACT - 1) / 2
+    torch.testing.assert_close(
+        gripper_index(torch.tensor([-0.3, 0.0, 1e-3])), torch.tensor([0, 1, 2])
+    )
+
+    sampler = _gripper_sampler(n=2000)
+    b = sampler.sample()
+    with torch.no_grad():  # online and target heads apart, so the double-DQN choice shows
+        for p in sac.grasp_target.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    _, td = grasp_loss(sac, b)
+    with torch.no_grad():
+        best = sac.grasp(b.next_obs).argmax(-1)
+        q_next = sac.grasp_target(b.next_obs)[torch.arange(len(best)), best]
+        target = b.reward + sac.cfg.gamma * (1 - b.done) * q_next
+        idx = (torch.sign(b.action[:, -1]) + 1).long()
+        taken = sac.grasp(b.obs)[torch.arange(len(idx)), idx]
+    torch.testing.assert_close(td, (taken - target).square().mean())
+
+    for _ in range(300):
+        sac.update([sampler.sample()], bc_only=True)
+    obs = torch.randn(500, OBS)
+    with torch.no_grad():
+        acts = sac.policy(obs)
+    assert acts.shape == (500, ACT)
+    assert set(acts[:, -1].tolist()) <= set(GRIPPER_COMMANDS)
+    want = torch.where(obs[:, 0] > 0, 1.0, -1.0)
+    assert float((acts[:, -1] == want).float().mean()) > 0.85  # 0.95 measured; chance 1/3
+    a = sac.policy.act(obs[0].numpy(), deterministic=False)
+    assert a.shape == (ACT,) and a[-1] in GRIPPER_COMMANDS
+
+
+def test_a_grasp_critic_updates_online_and_survives_a_state_dict_round_trip():
+    torch.manual_seed(0)
+    cfg = SACConfig(gripper_critic=True, hidden=(32, 32))
+    sac = SAC(OBS, ACT, cfg)
+    before = _params(sac.grasp)
+    stats = sac.update(_gripper_sampler().sample)
+    assert (
+        math.isfinite(stats.grasp_loss)
+        and SAC(OBS, ACT).update(_sampler().sample).grasp_loss is None
+    )
+    assert any(not torch.equal(a, b) for a, b in zip(before, sac.grasp.parameters(), strict=True))
+    copy_ = SAC(OBS, ACT, cfg)
+    copy_.load_state_dicts(sac.state_dicts())
+    x = torch.randn(8, OBS)
+    with torch.no_grad():
+        torch.testing.assert_close(copy_.policy(x), sac.policy(x))
+        torch.testing.assert_close(copy_.grasp_target(x), sac.grasp_target(x))
+    assert (
+        copy_.grasp_opt.state_dict()["state"].keys() == sac.grasp_opt.state_dict()["state"].keys()
+    )

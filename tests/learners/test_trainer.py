@@ -99,3 +99,24 @@ def test_curves_align_link_evaluations_by_order_and_others_by_step(tmp_path):
         paths.append(p)
     out = plot_curves({"link": paths}, tmp_path / "c.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_grasp_critic_job_trains_evaluates_and_exports_its_hybrid_policy(tmp_path, lift_demos):
+    """``learner.gripper_critic``: the job acts, evaluates and exports the actor with the
+    grasp critic; the exported policy's gripper commands are the three discrete ones."""
+    from learners.networks import GRIPPER_COMMANDS, HybridActor
+
+    cfg = JobConfig(
+        task="lift", datasets=[str(lift_demos)], steps=260,
+        eval={"every": 0, "episodes": 1, "final_episodes": 1},
+        learner={"gripper_critic": True, "hidden": (32, 32), "batch_size": 32,
+                 "pretrain_steps": 20, "learning_starts": 50},
+    )  # fmt: skip
+    train(cfg, tmp_path, progress=False)
+    rows = read_metrics(tmp_path / "metrics.jsonl")
+    grasp = [r["grasp_loss"] for r in rows if r["kind"] == "train"]
+    assert grasp and all(np.isfinite(grasp))
+    actor, meta = load_actor(tmp_path / "policy")
+    assert isinstance(actor, HybridActor) and meta["actor"]["kind"] == "hybrid_gripper"
+    a = actor.act(np.zeros(actor.obs_dim, np.float32))
+    assert a.shape == (7,) and a[-1] in GRIPPER_COMMANDS
