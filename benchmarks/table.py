@@ -20,6 +20,8 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
 - An ablation is a variant: ``--variant NAME --learner JSON`` merges the JSON into the SAC
   rows' ``learner`` section and names the runs ``<task>_<method>@NAME_s<seed>``, reported as
   rows of their own beside the defaults.
+- ``--report`` runs nothing: it writes the report from every finished run under ``OUT/runs``
+  and the verified logs in ``OUT/verified.json`` (each harness run adds its own there).
 - Writes ``OUT/results.json``, ``docs/RESULTS.md`` (``--doc``) and a PNG of the curves per
   task (``docs/img/results_<task>.png``).
 """
@@ -265,6 +267,8 @@ def main() -> None:
     ap.add_argument("--url", default=None, help="a running service (default: start one)")
     ap.add_argument("--doc", type=Path, default=None, help="write the table here (RESULTS.md)")
     ap.add_argument("--img", type=Path, default=None, help="directory of the curve PNGs")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: report every finished run under OUT/runs")  # fmt: skip
     ap.add_argument("--variant", default=None, help="name of an ablation (with --learner)")
     ap.add_argument("--learner", type=json.loads, default=None,
                     help="JSON merged into the SAC rows' learner section (needs --variant)")  # fmt: skip
@@ -276,6 +280,14 @@ def main() -> None:
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.report:
+        results, verified = finished_runs(out), _verified(out)
+        md = write_report(results, verified, args, img_dir=args.img or out,
+                          doc_dir=args.doc.parent if args.doc else None)  # fmt: skip
+        if args.doc:
+            args.doc.write_text(md)
+        print(md)
+        return
     service = Service(out, args.url) if any(m != "bc" for m in args.methods) else None
     results: list[dict] = []
     verified: dict[str, dict] = {}
@@ -316,11 +328,25 @@ def main() -> None:
         if service is not None:
             service.close()
     (out / "results.json").write_text(json.dumps({"runs": results, "verified": verified}, indent=2))
+    (out / "verified.json").write_text(json.dumps(_verified(out) | verified, indent=2))
     md = write_report(results, verified, args, img_dir=args.img or out,
                       doc_dir=args.doc.parent if args.doc else None)  # fmt: skip
     if args.doc:
         args.doc.write_text(md)
     print(md)
+
+
+def _verified(out: Path) -> dict:
+    f = out / "verified.json"
+    return json.loads(f.read_text()) if f.exists() else {}
+
+
+def finished_runs(out: Path) -> list[dict]:
+    """Every finished run's result under ``OUT/runs``, by task, method, variant and seed."""
+    order = {t: i for i, t in enumerate(TASKS)} | {m: i for i, m in enumerate(METHODS)}
+    runs = [json.loads(f.read_text()) for f in (out / "runs").glob("*/result.json")]
+    return sorted(runs, key=lambda r: (order[r["task"]], order[r["method"]],
+                                       r.get("variant") or "", r["seed"]))  # fmt: skip
 
 
 def _dataset(c, out: Path, task: str, demos: Path) -> str:

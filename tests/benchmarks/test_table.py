@@ -53,3 +53,21 @@ def test_a_variant_merges_its_learner_section_and_reports_as_a_row_of_its_own(tm
     lines = [x for x in md.splitlines() if x.startswith("| SAC")]
     assert lines[0].startswith("| SAC + demos | **50%**")
     assert lines[1].startswith('| SAC + demos [anchor1: `{"prior_anchor": 1.0}`] | **70%**')
+
+
+def test_the_report_reads_every_finished_run_in_order(tmp_path):
+    import json
+
+    from benchmarks.table import finished_runs
+
+    for name, task, method, variant, seed in [
+        ("stack_sac@a_s0", "stack", "sac", "a", 0), ("lift_sac_s1", "lift", "sac", None, 1),
+        ("lift_bc_s0", "lift", "bc", None, 0), ("lift_sac_s0", "lift", "sac", None, 0),
+    ]:  # fmt: skip
+        d = tmp_path / "runs" / name
+        d.mkdir(parents=True)
+        (d / "result.json").write_text(json.dumps(
+            {"task": task, "method": method, "variant": variant, "seed": seed}))  # fmt: skip
+    (tmp_path / "runs" / "lift_sac_s2").mkdir()  # unfinished: no result yet
+    got = [(r["task"], r["method"], r["seed"]) for r in finished_runs(tmp_path)]
+    assert got == [("lift", "bc", 0), ("lift", "sac", 0), ("lift", "sac", 1), ("stack", "sac", 0)]
