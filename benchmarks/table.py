@@ -3,7 +3,7 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
 
     .venv/bin/python -m benchmarks.table --out runs/table [--tasks lift stack pick_place_can]
         [--seeds 0 1 2] [--methods bc sac sac+human] [--url http://127.0.0.1:8000]
-        [--variant NAME --learner '{"prior_anchor": 1.0}']
+        [--variant NAME --learner '{"gripper_critic": true}']
 
 - The SAC rows are jobs submitted to a running ``hilserve serve`` over REST (one is started
   on a free port unless ``--url`` names one): robot, actor, learner, recorder and simulated

@@ -274,7 +274,6 @@ class LearnerCore(JobCore):
                 stats = self.algo.update([self.sampler.sample()], bc_only=True, metrics=log_now)
                 if log_now and log is not None:
                     log(i + 1, stats.to_dict())
-            self.algo.freeze_prior()
         self.pretrained = True
 
     def due(self) -> int:

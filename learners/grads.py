@@ -270,11 +270,6 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
         gmean[:k] += err.mul_(2.0 / k).mul_(1 - det.square())
     else:
         bc = torch.zeros(())
-    if sac.prior is not None and cfg.prior_anchor and k < n:  # sac.prior_anchor's term
-        det_on = torch.tanh(mean[k:])
-        err = det_on - sac.prior(obs[k:])
-        loss = loss + cfg.prior_anchor * err.square().sum(-1).mean()
-        gmean[k:] += err.mul_(2.0 * cfg.prior_anchor / (n - k)).mul_(1 - det_on.square())
     graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(LOG_STD_HALF_RANGE))
     grads = _mlp_backward(actor.net, torch.cat([gmean, graw], dim=-1), saved)
     return loss, logp, bc, [grads[p] for p in actor.parameters()]

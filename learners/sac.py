@@ -89,12 +89,6 @@ class SACConfig(Config):
     """Offline updates on the demos before any env step: the critics learn TD on the demos
     while the actor is behaviour-cloned (the BC-initialised actor of IBRL, Hu et al. 2023).
     0 disables."""
-    prior_anchor: float = Field(0.0, ge=0, le=100)
-    """Weight of a pull toward the pre-trained policy on the online rows: ``prior_anchor *
-    |pi(s) - pi_0(s)|^2``, pi_0 the behaviour-cloned actor frozen at the end of
-    ``pretrain_steps``, the mean actions compared (the BC term anchors only the offline
-    rows, so the states the policy reaches off the demos have no pull at all). 0 disables;
-    no effect without pre-training."""
     gripper_critic: bool = False
     """HIL-SERL's grasp critic: the gripper (the task's last action) is driven by the greedy
     command of a DQN over open / hold / close (double-DQN targets on the same reward), the
@@ -183,22 +177,11 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
     q = sac.critic(batch.obs, action, params).mean(dim=0)
     entropy_term = (sac.temperature.detach() * logp).mean()
-    anchor = prior_anchor(sac, batch.obs[k:], det[k:])
     if sac.cfg.bc_alpha > 0 and k > 0:
         bc = bc_mse(det[:k], batch.action[:k])
         lam = sac.cfg.bc_alpha / (q.abs().mean().detach() + 1e-6)
-        return entropy_term - lam * q.mean() + bc + anchor, logp, bc
-    return entropy_term - q.mean() + anchor, logp, torch.zeros(())
-
-
-def prior_anchor(sac: SAC, obs: Tensor, det: Tensor) -> Tensor:
-    """``prior_anchor`` times the mean squared distance of the actor's mean actions ``det``
-    from the frozen pre-trained actor's on the (online) rows ``obs``; 0 without a prior."""
-    if sac.prior is None or not sac.cfg.prior_anchor or not len(obs):
-        return torch.zeros((), device=det.device)
-    with torch.no_grad():
-        target = sac.prior(obs)
-    return sac.cfg.prior_anchor * (det - target).square().sum(-1).mean()
+        return entropy_term - lam * q.mean() + bc, logp, bc
+    return entropy_term - q.mean(), logp, torch.zeros(())
 
 
 def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
@@ -313,21 +296,10 @@ class SAC:
             self._grasp_target_params = list(self.grasp_target.parameters())
             self.policy = HybridActor(self.actor, self.grasp)
         self._pretrain_opt: torch.optim.Optimizer | None = None
-        self.prior: TanhGaussianActor | None = None
-        """The actor frozen after pre-training, for ``prior_anchor`` (:meth:`freeze_prior`)."""
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self._actor_params = list(self.actor.parameters())
         self.num_updates = 0
-
-    def freeze_prior(self) -> None:
-        """Keep a frozen copy of the actor as it is now (after pre-training) as the prior
-        ``prior_anchor`` pulls toward; nothing when the anchor is off."""
-        if self.cfg.prior_anchor > 0:
-            self.prior = self._frozen_actor()
-
-    def _frozen_actor(self) -> TanhGaussianActor:
-        return copy.deepcopy(self.actor).requires_grad_(False).eval()
 
     def networks(self) -> list[torch.nn.Module]:
         """Actor, critics, target critics (and grasp critics): what holds an ObsNorm."""
@@ -480,7 +452,6 @@ class SAC:
                 "critic_opt": self.critic_opt.state_dict(),
                 "temperature_opt": self.temperature_opt.state_dict(),
                 "num_updates": self.num_updates,
-                "prior": None if self.prior is None else self.prior.state_dict(),
                 "grasp_opt": None if self.grasp is None else self.grasp_opt.state_dict(),
                 "config": self.cfg.model_dump(mode="json"),
                 "obs_dim": self.obs_dim,
@@ -503,9 +474,6 @@ class SAC:
             self.grasp.load_state_dict(d["critic"]["grasp"])
             self.grasp_target.load_state_dict(d["critic"]["grasp_target"])
             self.grasp_opt.load_state_dict(ts["grasp_opt"])
-        if ts.get("prior") is not None:
-            self.prior = self._frozen_actor()
-            self.prior.load_state_dict(ts["prior"])
 
 
 @torch.no_grad()

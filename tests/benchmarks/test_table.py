@@ -41,18 +41,18 @@ def test_the_job_configs_of_a_row_and_the_report(tmp_path):
 
 def test_a_variant_merges_its_learner_section_and_reports_as_a_row_of_its_own(tmp_path):
     args = SimpleNamespace(steps=None, eval_every=None, episodes=20, bc_steps=500,
-                           learner={"prior_anchor": 1.0}, variant="anchor1")  # fmt: skip
-    assert job_config("stack", "sac", 0, ["d"], args)["learner"] == {"prior_anchor": 1.0}
+                           learner={"gripper_critic": True}, variant="grasp")  # fmt: skip
+    assert job_config("stack", "sac", 0, ["d"], args)["learner"] == {"gripper_critic": True}
     assert job_config("stack", "bc", 0, ["d"], args)["learner"] == {"algo": "bc"}
     base = {"task": "stack", "seed": 0, "step0": 0.4, "stable_90": None, "wall_s": 60,
             "curve": [(0, 0.4)], "final": {"success_rate": 0.5, "cycle_time_s": 3.0}}  # fmt: skip
     runs = [base | {"method": "sac"},
-            base | {"method": "sac", "variant": "anchor1", "learner": {"prior_anchor": 1.0},
+            base | {"method": "sac", "variant": "grasp", "learner": {"gripper_critic": True},
                     "final": {"success_rate": 0.7, "cycle_time_s": 3.0}}]  # fmt: skip
     md = write_report(runs, {}, args, img_dir=tmp_path)
     lines = [x for x in md.splitlines() if x.startswith("| SAC")]
     assert lines[0].startswith("| SAC + demos | **50%**")
-    assert lines[1].startswith('| SAC + demos [anchor1: `{"prior_anchor": 1.0}`] | **70%**')
+    assert lines[1].startswith('| SAC + demos [grasp: `{"gripper_critic": true}`] | **70%**')
 
 
 def test_the_report_reads_every_finished_run_in_order(tmp_path):

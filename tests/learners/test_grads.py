@@ -70,10 +70,12 @@ def test_critic_gradients_match_autograd(name):
     _close(got, want)
 
 
-def _actor_grads_match(sac: SAC, batch: Batch) -> torch.Tensor:
-    """The hand-written actor loss, log-probs, BC term and gradients against autograd's on
-    the same Gaussian noise; returns the loss."""
-    torch.manual_seed(7)
+@pytest.mark.parametrize("num_offline", [B // 2, 0])
+@pytest.mark.parametrize("name", CONFIGS)
+def test_actor_gradients_match_autograd(name, num_offline):
+    sac = _sac(CONFIGS[name])
+    batch = _batch(num_offline)
+    torch.manual_seed(7)  # the same Gaussian noise for both
     loss, logp, bc = actor_loss(sac, batch)
     want = torch.autograd.grad(loss, sac._actor_params)
     torch.manual_seed(7)
@@ -83,30 +85,6 @@ def _actor_grads_match(sac: SAC, batch: Batch) -> torch.Tensor:
     assert torch.allclose(got_logp, logp.detach(), rtol=1e-5, atol=1e-4)
     assert torch.allclose(got_bc, bc.detach(), rtol=1e-5)
     _close(got, want)
-    return loss.detach()
-
-
-@pytest.mark.parametrize("num_offline", [B // 2, 0])
-@pytest.mark.parametrize("name", CONFIGS)
-def test_actor_gradients_match_autograd(name, num_offline):
-    _actor_grads_match(_sac(CONFIGS[name]), _batch(num_offline))
-
-
-@pytest.mark.parametrize("num_offline", [B // 2, 0])
-def test_the_prior_anchor_gradients_match_autograd(num_offline):
-    """The pull toward the frozen pre-trained actor on the online rows, with a prior that
-    differs from the actor so that the term and its gradient are not zero."""
-    sac = _sac(SACConfig(prior_anchor=2.0))
-    sac.freeze_prior()
-    with torch.no_grad():
-        for p in sac.prior.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    batch = _batch(num_offline)
-    loss = _actor_grads_match(sac, batch)
-    sac.prior = None
-    torch.manual_seed(7)
-    without, _, _ = actor_loss(sac, batch)
-    assert float(loss - without.detach()) > 1e-4  # the anchor adds to the loss
 
 
 def test_explicit_and_autograd_updates_agree_over_many_steps():

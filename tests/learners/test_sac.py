@@ -192,35 +192,6 @@ def test_a_bad_config_is_refused_by_field():
         SACConfig.model_validate({"hiden": [8]})
 
 
-def test_the_prior_anchor_holds_the_online_rows_near_the_frozen_actor_and_is_checkpointed():
-    """With a strong anchor, the actor's mean actions on online rows stay nearer the actor
-    frozen at the end of pre-training than without it; the prior survives a state-dict
-    round trip, and with the anchor off none is kept."""
-    off = SAC(OBS, ACT, SACConfig())
-    off.freeze_prior()
-    assert off.prior is None
-
-    drift = {}
-    for weight in (0.0, 50.0):
-        torch.manual_seed(0)
-        sac = SAC(OBS, ACT, SACConfig(prior_anchor=weight or 1e-9, actor_lr=1e-3))
-        sac.freeze_prior()
-        sampler = _sampler()
-        for _ in range(60):
-            sac.update([sampler.sample()])
-        b = sampler.sample()
-        with torch.no_grad():
-            online = b.obs[b.num_offline :]
-            drift[weight] = float((sac.actor(online) - sac.prior(online)).square().mean())
-    assert drift[50.0] < 0.5 * drift[0.0]
-
-    copy_ = SAC(OBS, ACT, SACConfig(prior_anchor=50.0))
-    copy_.load_state_dicts(sac.state_dicts())
-    x = torch.randn(5, OBS)
-    assert torch.equal(copy_.prior(x), sac.prior(x))
-    assert not any(p.requires_grad for p in copy_.prior.parameters())
-
-
 def _gripper_sampler(seed=0, n=600):
     """Demos whose gripper command is the sign of the first feature (close above 0, open
     below), the arm's actions random; no reward."""
