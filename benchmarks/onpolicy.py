@@ -17,7 +17,8 @@ The per-step variants (Q actor-critic per step, TD(lambda), Konda-Tsitsiklis) up
 every env step of one env: a few hundred env steps/s here, so LunarLander's 1M steps take
 about an hour a run; ``--steps`` and ``--methods`` cut the table down. Resumable: a run
 whose ``result.json`` exists is read back, not run again, so the table can be built over
-several invocations (one env or a few seeds at a time) and then written whole.
+several invocations (one env or a few seeds at a time) and then written whole; ``--report``
+writes the table and curves of the runs finished so far without running any.
 """
 
 from __future__ import annotations
@@ -101,15 +102,23 @@ def method_config(name: str, env_id: str):
     return cls(**{**PRESETS.get(env_id, {}).get(algo, {}), **over})
 
 
+def _finished(job: dict) -> dict | None:
+    """The job's result if an earlier invocation finished it with the same budget."""
+    done = Path(job["dir"]) / "result.json"
+    if done.exists():
+        s = json.loads(done.read_text())
+        if s.get("budget") == job["steps"]:
+            return s
+    return None
+
+
 def _run(job: dict) -> dict:
     from benchmarks.onpolicy_peers import SB3_ALGOS, sb3_train
     from learners.onpolicy.train import train
 
     done = Path(job["dir"]) / "result.json"
-    if done.exists():  # finished by an earlier invocation with the same budget: not rerun
-        s = json.loads(done.read_text())
-        if s.get("budget") == job["steps"]:
-            return s
+    if (s := _finished(job)) is not None:  # not rerun
+        return s
     cfg = method_config(job["name"], job["env"])
     kw = {"eval_every": job["eval_every"], "eval_episodes": job["eval_episodes"],
           "final_episodes": job["final_episodes"]}  # fmt: skip
@@ -224,6 +233,8 @@ def main() -> None:
     ap.add_argument("--final-episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--speed-rounds", type=int, default=3, help="0: no PPO speed check")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: the table and curves of the runs already finished")  # fmt: skip
     ap.add_argument("--speed-steps", type=int, default=16_384)
     args = ap.parse_args()
 
@@ -244,8 +255,12 @@ def main() -> None:
                              "final_episodes": args.final_episodes,
                              "dir": str(out / env / f"{name.replace(' ', '_')}_s{seed}")})  # fmt: skip
     t0 = time.time()
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = pool.map(_run, jobs, chunksize=1)
+    if args.report:  # the finished runs only, nothing run
+        results = [s for s in map(_finished, jobs) if s is not None]
+        args.speed_rounds = 0
+    else:
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            results = pool.map(_run, jobs, chunksize=1)
     report = {"machine": machine(), "wall_s": time.time() - t0, "runs": results}
     md = summarise(results, args.envs, names)
     if args.speed_rounds:

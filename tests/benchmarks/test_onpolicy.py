@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from benchmarks.onpolicy import _run
+from benchmarks.onpolicy import _finished, _run
 
 
 def _job(tmp_path, steps: int) -> dict:
@@ -22,6 +22,7 @@ def test_a_finished_run_is_read_back_and_a_new_budget_runs_again(tmp_path):
 
     again = _run(_job(tmp_path, 512))
     assert again == stored  # read back: the same wall-clock, nothing trained
+    assert _finished(_job(tmp_path, 512)) == stored and _finished(_job(tmp_path, 256)) is None
 
     other = _run(_job(tmp_path, 1024))
     assert other["budget"] == 1024 and other["wall_s"] != first["wall_s"]
