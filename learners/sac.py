@@ -237,10 +237,10 @@ class UpdateStats:
     critic_grad_norm: float
     actor_grad_norm: float
     grasp_loss: float | None = None
-    """The grasp critic's TD error (``gripper_critic``), else None."""
+    """The grasp critic's TD error (``gripper_critic``), else None (and left out of the row)."""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {k: v for k, v in asdict(self).items() if v is not None}
 
 
 class SAC:

@@ -265,7 +265,7 @@ def test_a_grasp_critic_updates_online_and_survives_a_state_dict_round_trip():
     stats = sac.update(_gripper_sampler().sample)
     assert (
         math.isfinite(stats.grasp_loss)
-        and SAC(OBS, ACT).update(_sampler().sample).grasp_loss is None
+        and "grasp_loss" not in SAC(OBS, ACT).update(_sampler().sample).to_dict()
     )
     assert any(not torch.equal(a, b) for a, b in zip(before, sac.grasp.parameters(), strict=True))
     copy_ = SAC(OBS, ACT, cfg)
