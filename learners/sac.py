@@ -95,7 +95,9 @@ class SACConfig(Config):
     continuous actor and critics see the arm's actions only. The continuous actor's
     gripper output otherwise sits near 0 after RL and flips sign from step to step (measured
     on stack: 11-20 flips an episode against BC's 3.4), and a robosuite gripper follows the
-    sign. Needs a task whose last action is named ``gripper``."""
+    sign. Needs a task whose last action is named ``gripper``. Off by default: on stack's
+    one probe so far (journal 2026-12-20) the greedy command flipped as often (9.1 an episode
+    at 10k env steps); HIL-SERL adds a grasp penalty for that, not built here."""
     gripper_margin: float = Field(0.05, ge=0, le=10)
     """DQfD's large-margin loss on the offline rows (Hester et al. 2018), ``max_g [Q(s, g) +
     margin * (g != g_demo)] - Q(s, g_demo)``: the demonstrated (or the human's) command
