@@ -5,6 +5,7 @@ PandaPickCube with the same scripted-expert demos, one after the other on this m
     .venv/bin/python -m benchmarks.versus_lerobot --out runs/bench/versus \
         [--systems lerobot-defaults lerobot-matched hilserve] [--seeds 0 1 2] \
         [--steps 2000] [--minutes 10] [--eval-episodes 20] [--final-episodes 50]
+    .venv/bin/python -m benchmarks.versus_lerobot --out runs/bench/versus --report
 
 Needs the ``benchmark`` dependency group (``uv sync --group benchmark``). Per system and seed:
 success over evaluation episodes against env steps and wall-clock (from each system's first
@@ -20,6 +21,9 @@ process still running at its hard timeout (``--lerobot-timeout``, default the mi
 its error. ``--kill-actor-at S``: each system's actor gets a ``kill -9`` S seconds into
 its run (hilserve's runner restarts it; LeRobot's actor is started again with the same
 command, as its user would); the table says what came after (LeRobot #3979 reports a hang).
+The table leads with the medians over seeds per system; ``--img`` is the PNG of the curves
+(success against env steps and against minutes); ``--report`` writes both from the finished
+runs and runs nothing.
 """
 
 from __future__ import annotations
@@ -253,6 +257,86 @@ HEADER = (
 )
 
 
+def plot(results: list[dict], path: Path) -> Path:
+    """Success against env steps and against wall-clock minutes, a line per run, a colour
+    per system."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    colours = dict(zip(SYSTEMS, ["tab:gray", "tab:orange", "tab:red", "tab:blue"], strict=True))
+    seen: set[str] = set()
+    for r in results:
+        pts = [c for c in r.get("curve") or [] if c.get("success_rate") is not None]
+        if not pts:
+            continue
+        label = None if r["system"] in seen else r["system"]
+        seen.add(r["system"])
+        for ax, x in zip(axes, ([c["step"] or 0 for c in pts], [c["wall_s"] / 60 for c in pts]),
+                         strict=True):  # fmt: skip
+            ax.plot(x, [100 * c["success_rate"] for c in pts], "o-", lw=1.2, ms=3,
+                    color=colours[r["system"]], label=label, alpha=0.8)  # fmt: skip
+    axes[0].set_xlabel("env steps")
+    axes[1].set_xlabel("wall-clock (min, from the first process start)")
+    axes[0].set_ylabel("success %")
+    for ax in axes:
+        ax.axhline(90, color="k", lw=0.5, ls=":")
+        ax.grid(alpha=0.3)
+    if seen:
+        axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle("gym-hil PandaPickCube: LeRobot's HIL-SERL vs hilserve (a line per seed)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def medians(results: list[dict]) -> str:
+    """Per system: median over seeds of env steps and minutes to 90% (a run that never got
+    there counts as its whole budget, marked '>'), final success, actor env steps/s."""
+    import statistics
+
+    lines = ["| system | seeds | env steps to 90% (median) | min to 90% (median) | final success "
+             "% (median) | actor env steps/s (median) |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for system in SYSTEMS:
+        rs = [r for r in results if r["system"] == system]
+        if not rs:
+            continue
+        steps, mins, censored = [], [], False
+        for r in rs:
+            s90, m90 = to_90(r.get("curve") or [])
+            if s90 is None:  # never at 90%: at least the whole run
+                censored = True
+                s90, m90 = r.get("env_steps") or 0, r["wall_s"] / 60
+            steps.append(s90)
+            mins.append(m90)
+        fins = [c["success_rate"] for r in rs for c in r.get("curve") or []
+                if c.get("final") and c.get("success_rate") is not None]  # fmt: skip
+        sps = [r["actor_steps_per_s"] for r in rs if r.get("actor_steps_per_s")]
+        mark = "> " if censored else ""
+
+        def med(xs, fmt):
+            return "-" if not xs else format(statistics.median(xs), fmt)
+
+        lines.append(f"| {system} | {len(rs)} | {mark}{med(steps, '.0f')} | {mark}{med(mins, '.1f')} | "
+                     f"{med([100 * f for f in fins], '.0f')} | {med(sps, '.2f')} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def report(results: list[dict], out: Path, img: Path | None) -> str:
+    from benchmarks.common import machine
+
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    table = f"{machine()}\n\n{medians(results)}\n\n{HEADER}\n" + "\n".join(row(r) for r in results)
+    (out / "table.md").write_text(table + "\n")
+    if img is not None:
+        print(f"curves: {plot(results, img)}")
+    return table
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/bench/versus"))
@@ -275,8 +359,17 @@ def main() -> None:
     ap.add_argument("--kill-actor-at", type=float, default=None,
                     help="kill -9 each system's actor this many s into its run (then hilserve's "
                     "runner restarts it; LeRobot's is started again, as a user would)")  # fmt: skip
+    ap.add_argument("--img", type=Path, default=Path("docs/img/versus_lerobot.png"))
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing: the table and PNG from the finished runs in --out")  # fmt: skip
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.report:
+        done = sorted(args.out.glob("*-s*/result.json"))
+        results = [json.loads(d.read_text()) for d in done]
+        results.sort(key=lambda r: (r["seed"], SYSTEMS.index(r["system"])))
+        print(report(results, args.out, args.img))
+        return
     demos = record_demos_once(args.out, args.demos)
     results = []
     for seed in args.seeds:
@@ -295,12 +388,7 @@ def main() -> None:
             done.write_text(json.dumps(r, indent=2, default=str))
             print(f"  {r['status']} {r.get('errors') or ''}", flush=True)
             results.append(r)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2, default=str))
-    from benchmarks.common import machine
-
-    table = f"{machine()}\n\n{HEADER}\n" + "\n".join(row(r) for r in results)
-    (args.out / "table.md").write_text(table + "\n")
-    print(table)
+    print(report(results, args.out, args.img))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,12 @@ env's ``info["succeed"]`` at some step. Prints a JSON line per episode, then the
 
 (LeRobot's own ``lerobot.rl.eval_policy`` cannot be used: it loads its dataset from the hub
 and steps the tuple ``make_robot_env`` returns.)
+
+``make_robot_env`` always makes gym-hil with ``image_obs=True``: every step renders two camera
+views, ~0.5 s of a ~0.53 s step on a 2-core CPU without a GPU. When the policy reads no image
+feature (state-only, as this benchmark trains it) the evaluation puts blank frames of the same
+shape in the observation instead of rendering them (``--render`` renders anyway): the policy's
+input, the physics and the success signal are the same, the evaluation ~20x faster.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -27,6 +35,8 @@ def main() -> None:
     ap.add_argument("--config", type=Path, required=True)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--render", action="store_true", help="render the cameras even when "
+                    "the policy reads no image")  # fmt: skip
     args = ap.parse_args()
 
     import draccus
@@ -45,6 +55,9 @@ def main() -> None:
     cfg = draccus.parse(TrainRLServerPipelineConfig, config_path=str(args.config), args=[])
     torch.manual_seed(args.seed)
     env, teleop = make_robot_env(cfg.env)
+    reads_images = any("image" in k for k in cfg.policy.input_features)
+    if not (args.render or reads_images or args.probe):
+        blank_frames(env)
     env_proc, action_proc = make_processors(env, teleop, cfg.env, "cpu")
     if args.probe:
         return probe(env, env_proc, action_proc, args.probe)
@@ -74,6 +87,14 @@ def main() -> None:
     env.close()
     print(json.dumps({"success_rate": wins / args.episodes, "episodes": args.episodes,
                       "env_steps": steps, "eval_s": time.perf_counter() - t0}))  # fmt: skip
+
+
+def blank_frames(env) -> None:
+    """Make gym-hil's ``render`` return blank frames of its real frames' shape: the
+    observation keeps its ``pixels`` (the processors expect them), nothing is drawn."""
+    base = env.unwrapped
+    frames = [np.zeros_like(f) for f in base.render()]
+    base.render = lambda: [f for f in frames]
 
 
 def probe(env, env_proc, action_proc, n: int) -> None:
