@@ -209,6 +209,12 @@ class JobConfig(Config):
             if names[-1] != "gripper":
                 raise ValueError(f"gripper_critic: task {task!r} has no gripper as its last "
                                  f"action (its actions: {', '.join(names)})")  # fmt: skip
+        if getattr(v, "grasp_penalty", 0.0):
+            if not v.gripper_critic:
+                raise ValueError("grasp_penalty: it is the grasp critic's; set gripper_critic")
+            if task is not None and get_task(task).gripper is None:
+                raise ValueError(f"grasp_penalty: task {task!r} does not say where its "
+                                 "gripper's state is in the observation (TaskSpec.gripper)")  # fmt: skip
         return v
 
     @field_validator("interventions")

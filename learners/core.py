@@ -212,7 +212,11 @@ class LearnerCore(JobCore):
         demos = load_demos(cfg.datasets, spec, cfg.reward)
         if not self.is_sac and not demos:
             raise ValueError("bc needs demonstrations (datasets)")
-        self.algo: SAC | BC = (SAC if self.is_sac else BC)(spec.obs_dim, spec.action_dim, self.lc)
+        if self.is_sac:
+            gripper = (spec.gripper, spec.obs_slices()) if spec.gripper else None
+            self.algo: SAC | BC = SAC(spec.obs_dim, spec.action_dim, self.lc, gripper=gripper)
+        else:
+            self.algo = BC(spec.obs_dim, spec.action_dim, self.lc)
         if self.lc.obs_norm and demos is not None and len(demos):
             set_obs_norm(self.algo.networks(), *obs_stats(demos.obs))
         warm = read_warm_start(cfg.warm_start, spec) if self.is_sac else None

@@ -28,6 +28,7 @@ from learners.networks import (
     TanhGaussianActor,
     gripper_index,
 )
+from robot_io.spec import GripperSense
 from robot_io.strict import Config
 
 
@@ -104,6 +105,12 @@ class SACConfig(Config):
     ranks first by this much, so the greedy gripper follows the demos where it has no
     experience of its own. DQfD uses 0.8 for Atari's Q-values; with 0/1 rewards Q is 0.2-0.3
     on stack (measured), so 0.05. 0 disables."""
+    grasp_penalty: float = Field(0.0, ge=-1, le=0)
+    """HIL-SERL's gripper penalty, added to the grasp critic's reward (only its) on every
+    command that changes the gripper's state: close while it is open, open while it is
+    closed (at rest, read off the observation: ``TaskSpec.gripper``). hil-serl and gym-hil's
+    ``GripperPenaltyWrapper`` default to -0.05, LeRobot's gym-hil guide uses -0.02. 0
+    disables; needs ``gripper_critic`` and a task whose spec says where its gripper is."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
     """Learning rate of the actor's behaviour-cloning pre-training (BCConfig.lr), with an
     optimizer of its own so the RL phase starts with fresh Adam moments."""
@@ -193,7 +200,11 @@ def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
     with torch.no_grad():
         best = sac.grasp(batch.next_obs).argmax(-1, keepdim=True)
         q_next = sac.grasp_target(batch.next_obs).gather(-1, best).squeeze(-1)
-        target = batch.reward + sac.cfg.gamma * (1.0 - batch.done) * q_next
+        reward = batch.reward
+        if sac.cfg.grasp_penalty and sac.gripper_changes is not None:
+            changed = sac.gripper_changes(batch.obs, idx[:, 0])
+            reward = reward + sac.cfg.grasp_penalty * changed.to(reward.dtype)
+        target = reward + sac.cfg.gamma * (1.0 - batch.done) * q_next
     q = sac.grasp(batch.obs)
     taken = q.gather(-1, idx).squeeze(-1)
     td = (taken - target).square().mean()
@@ -203,6 +214,21 @@ def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
     margins = m * (1.0 - F.one_hot(idx[:k, 0], q.shape[-1]).to(q.dtype))
     large_margin = ((q[:k] + margins).max(-1).values - taken[:k]).mean()
     return td + large_margin, td
+
+
+def gripper_changes(sense: GripperSense, slices: dict[str, slice]):
+    """``changes(obs, idx)``: which rows' gripper command (``gripper_index``: 0 open, 1 hold,
+    2 close) changes the gripper's state, as gym-hil's ``GripperPenaltyWrapper`` tells it:
+    close while the gripper is open, open while it is closed, both at rest (``sense``)."""
+    qpos, qvel = slices[sense.qpos], slices[sense.qvel]
+
+    def changes(obs: Tensor, idx: Tensor) -> Tensor:
+        gap = obs[:, qpos.start] - obs[:, qpos.start + 1]
+        rest = obs[:, qvel].abs().amax(-1) < sense.rest_speed
+        opened = gap >= sense.open_gap
+        return rest & (((idx == 2) & opened) | ((idx == 0) & ~opened))
+
+    return changes
 
 
 def temperature_loss(sac: SAC, logp: Tensor) -> tuple[Tensor, Tensor]:
@@ -253,13 +279,25 @@ class SAC:
         action_dim: action size.
         cfg: hyper-parameters.
         device: where the networks live.
+        gripper: the task's gripper state (``TaskSpec.gripper``) and observation slices,
+            which ``grasp_penalty`` needs.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, cfg: SACConfig | None = None, device="cpu"):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        cfg: SACConfig | None = None,
+        device="cpu",
+        gripper: tuple[GripperSense, dict[str, slice]] | None = None,
+    ):
         self.cfg = cfg = cfg or SACConfig()
         self.obs_dim, self.action_dim = obs_dim, action_dim
         if cfg.gripper_critic and action_dim < 2:
             raise ValueError("gripper_critic needs an arm action besides the gripper")
+        if cfg.grasp_penalty and not (cfg.gripper_critic and gripper):
+            raise ValueError("grasp_penalty needs gripper_critic and the gripper's state")
+        self.gripper_changes = gripper_changes(*gripper) if gripper else None
         # the continuous actor and critics act in every action but a grasp critic's
         arm_dim = action_dim - 1 if cfg.gripper_critic else action_dim
         self.device = torch.device(device)

@@ -44,6 +44,26 @@ class ObsField:
 
 
 @dataclass(frozen=True)
+class GripperSense:
+    """Where a task's observation shows its gripper's state, for HIL-SERL's grasp penalty:
+    two finger positions (their gap, first minus second) and their speeds. At rest (every
+    finger speed under ``rest_speed``) the gripper is open from a gap of ``open_gap`` on,
+    else closed (shut, or closed on an object); moving, it is neither.
+
+    Args:
+        qpos: the finger positions' observation field.
+        qvel: the finger speeds' field.
+        open_gap: the smallest gap of an open gripper.
+        rest_speed: the finger speed under which the fingers are at rest.
+    """
+
+    qpos: str
+    qvel: str
+    open_gap: float
+    rest_speed: float
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """Everything a dataset, a policy or a robot driver must agree on for one task.
 
@@ -73,6 +93,7 @@ class TaskSpec:
         env_action_high: the upper ones.
         info_keys: ``info`` values recorded with demonstrations (``complementary_info.<key>``,
             as LeRobot's ``gym_manipulator`` records them).
+        gripper: where the observation shows the gripper's state (None: it does not say).
     """
 
     name: str
@@ -93,6 +114,7 @@ class TaskSpec:
     env_action_low: tuple[float, ...] = ()
     env_action_high: tuple[float, ...] = ()
     info_keys: tuple[str, ...] = ()
+    gripper: GripperSense | None = None
 
     @property
     def obs_dim(self) -> int:

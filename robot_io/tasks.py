@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from robot_io.spec import ObsField, RewardMode, StepResult, TaskSpec, task_reward
+from robot_io.spec import GripperSense, ObsField, RewardMode, StepResult, TaskSpec, task_reward
 
 __all__ = ["ObsField", "RewardMode", "StepResult", "TaskSpec", "task_reward"]  # (re-exported)
 
@@ -50,6 +50,11 @@ PANDA_PROPRIO: tuple[ObsField, ...] = (
     ObsField("robot0_joint_pos_sin", 7, "proprio"),
     ObsField("robot0_joint_vel", 7, "proprio"),
 )
+
+# The Panda gripper at rest: open at a gap of 0.078-0.079 m, shut on lift's and stack's cube at
+# 0.040 and on the can at 0.050 (the scripted experts' episodes, seed 0); moving, its fingers
+# go at 0.02-0.06, at rest under 0.001.
+PANDA_GRIPPER = GripperSense("robot0_gripper_qpos", "robot0_gripper_qvel", 0.07, 0.005)
 
 # OSC_POSE deltas (position in metres x 0.05, axis-angle x 0.5 at |a| = 1) and the gripper.
 OSC_ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
@@ -140,6 +145,7 @@ TASKS: dict[str, TaskSpec] = {
         horizon=100,
         control_freq=20.0,
         description="Lift the red cube off the table.",
+        gripper=PANDA_GRIPPER,
     ),
     "stack": TaskSpec(
         name="stack",
@@ -159,6 +165,7 @@ TASKS: dict[str, TaskSpec] = {
         horizon=200,
         control_freq=20.0,
         description="Stack the red cube on the green cube.",
+        gripper=PANDA_GRIPPER,
     ),
     "pick_place_can": TaskSpec(
         name="pick_place_can",
@@ -176,6 +183,7 @@ TASKS: dict[str, TaskSpec] = {
         control_freq=20.0,
         description="Pick the can and place it in its bin.",
         env_kwargs={"single_object_mode": 2, "object_type": "can"},
+        gripper=PANDA_GRIPPER,
     ),
     **GYM_TASKS,
 }

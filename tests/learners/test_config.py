@@ -54,6 +54,18 @@ def test_defaults_and_a_round_trip(tmp_path):
             {"task": "gym:Pendulum-v1", "learner": {"gripper_critic": True}},
             "learner: Value error, gripper_critic: task 'gym:Pendulum-v1' has no gripper",
         ),
+        (
+            {"learner": {"grasp_penalty": -0.05}},
+            "learner: Value error, grasp_penalty: it is the grasp critic's",
+        ),
+        (
+            {
+                "task": "panda_pick_cube",
+                "learner": {"gripper_critic": True, "grasp_penalty": -0.05},
+            },
+            "learner: Value error, grasp_penalty: task 'panda_pick_cube' does not say",
+        ),
+        ({"learner": {"grasp_penalty": 0.05}}, "learner.grasp_penalty: Input should be less"),
         ({"num_actors": 9}, "num_actors: Input should be less than or equal to 8"),
         ({"num_actors": 2, "local_robots": 3}, "local_robots: Value error, 3 is more than"),
     ],

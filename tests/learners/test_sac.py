@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from learners.buffer import MixedSampler, ReplayBuffer
+from learners.buffer import Batch, MixedSampler, ReplayBuffer
 from learners.networks import CriticEnsemble, TanhGaussianActor
 from learners.sac import SAC, SACConfig, polyak_update
 from robot_io.transitions import Transitions
@@ -277,3 +277,47 @@ def test_a_grasp_critic_updates_online_and_survives_a_state_dict_round_trip():
     assert (
         copy_.grasp_opt.state_dict()["state"].keys() == sac.grasp_opt.state_dict()["state"].keys()
     )
+
+
+def test_the_grasp_penalty_costs_the_commands_that_change_the_grippers_state():
+    """gym-hil's rule read off the observation: close while open, open while closed (shut or
+    on an object), at rest; a moving gripper and "hold" cost nothing. The grasp critic's
+    target carries the penalty, the arm critics' does not."""
+    from learners.sac import grasp_loss, gripper_changes, td_target
+    from robot_io.tasks import get_task
+
+    spec = get_task("stack")
+    sl = spec.obs_slices()
+    changes = gripper_changes(spec.gripper, sl)
+    obs = torch.zeros(7, spec.obs_dim)
+    gaps = [0.079, 0.079, 0.079, 0.040, 0.040, 0.002, 0.060]  # open x3, on a cube x2, shut, moving
+    for i, g in enumerate(gaps):
+        obs[i, sl["robot0_gripper_qpos"]] = torch.tensor([g / 2, -g / 2])
+    obs[6, sl["robot0_gripper_qvel"]] = torch.tensor([-0.03, 0.03])
+    idx = torch.tensor([2, 0, 1, 0, 2, 0, 0])  # close, open, hold, open, close, open, open
+    assert changes(obs, idx).tolist() == [True, False, False, True, False, True, False]
+
+    n = len(idx)
+    batch = Batch(obs=obs, action=torch.cat([torch.zeros(n, spec.action_dim - 1),
+                                             (idx - 1).float().unsqueeze(1)], 1),
+                  reward=torch.zeros(n), next_obs=obs, done=torch.ones(n),
+                  is_intervention=torch.zeros(n), num_offline=0)  # fmt: skip
+    cfg = dict(gripper_critic=True, hidden=(16, 16))
+    with pytest.raises(ValueError, match="grasp_penalty needs"):
+        SAC(spec.obs_dim, spec.action_dim, SACConfig(grasp_penalty=-0.05, **cfg))
+    torch.manual_seed(0)
+    plain = SAC(spec.obs_dim, spec.action_dim, SACConfig(**cfg))
+    torch.manual_seed(0)
+    pen = SAC(spec.obs_dim, spec.action_dim, SACConfig(grasp_penalty=-0.05, **cfg),
+              gripper=(spec.gripper, sl))  # fmt: skip
+    with torch.no_grad():
+        q = pen.grasp(obs)[torch.arange(n), idx]
+    _, td = grasp_loss(pen, batch)  # done rows: the target is the reward alone
+    want = -0.05 * changes(obs, idx).float()
+    torch.testing.assert_close(td, (q - want).square().mean())
+    _, td_plain = grasp_loss(plain, batch)
+    torch.testing.assert_close(td_plain, q.square().mean())
+    with torch.no_grad():
+        torch.testing.assert_close(
+            td_target(pen, pen._arm(batch)), td_target(plain, plain._arm(batch))
+        )

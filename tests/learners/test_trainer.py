@@ -102,15 +102,16 @@ def test_curves_align_link_evaluations_by_order_and_others_by_step(tmp_path):
 
 
 def test_a_grasp_critic_job_trains_evaluates_and_exports_its_hybrid_policy(tmp_path, lift_demos):
-    """``learner.gripper_critic``: the job acts, evaluates and exports the actor with the
-    grasp critic; the exported policy's gripper commands are the three discrete ones."""
+    """``learner.gripper_critic`` (with its grasp penalty, read off lift's observation): the
+    job acts, evaluates and exports the actor with the grasp critic; the exported policy's
+    gripper commands are the three discrete ones."""
     from learners.networks import GRIPPER_COMMANDS, HybridActor
 
     cfg = JobConfig(
         task="lift", datasets=[str(lift_demos)], steps=260,
         eval={"every": 0, "episodes": 1, "final_episodes": 1},
-        learner={"gripper_critic": True, "hidden": (32, 32), "batch_size": 32,
-                 "pretrain_steps": 20, "learning_starts": 50},
+        learner={"gripper_critic": True, "grasp_penalty": -0.05, "hidden": (32, 32),
+                 "batch_size": 32, "pretrain_steps": 20, "learning_starts": 50},
     )  # fmt: skip
     train(cfg, tmp_path, progress=False)
     rows = read_metrics(tmp_path / "metrics.jsonl")
