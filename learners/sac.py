@@ -107,8 +107,8 @@ class SACConfig(Config):
     on stack (measured), so 0.05. 0 disables."""
     grasp_penalty: float = Field(0.0, ge=-1, le=0)
     """HIL-SERL's gripper penalty, added to the grasp critic's reward (only its) on every
-    command that changes the gripper's state: close while it is open, open while it is
-    closed (at rest, read off the observation: ``TaskSpec.gripper``). hil-serl and gym-hil's
+    command that changes what the gripper does: close while it is open or opening, open
+    while it is closed or closing (read off the observation: ``TaskSpec.gripper``). hil-serl and gym-hil's
     ``GripperPenaltyWrapper`` default to -0.05, LeRobot's gym-hil guide uses -0.02. 0
     disables; needs ``gripper_critic`` and a task whose spec says where its gripper is."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
@@ -218,15 +218,19 @@ def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
 
 def gripper_changes(sense: GripperSense, slices: dict[str, slice]):
     """``changes(obs, idx)``: which rows' gripper command (``gripper_index``: 0 open, 1 hold,
-    2 close) changes the gripper's state, as gym-hil's ``GripperPenaltyWrapper`` tells it:
-    close while the gripper is open, open while it is closed, both at rest (``sense``)."""
+    2 close) changes what the gripper does. gym-hil's ``GripperPenaltyWrapper`` costs a
+    close while the gripper is open and an open while it is closed; a robosuite gripper
+    also moves a step per command, so a command against the fingers' motion (a reversal) is
+    a change too. At rest the gripper is opening when open, closing when closed (``sense``);
+    moving, it is doing what its gap's speed says. "Hold" changes nothing."""
     qpos, qvel = slices[sense.qpos], slices[sense.qvel]
 
     def changes(obs: Tensor, idx: Tensor) -> Tensor:
         gap = obs[:, qpos.start] - obs[:, qpos.start + 1]
-        rest = obs[:, qvel].abs().amax(-1) < sense.rest_speed
-        opened = gap >= sense.open_gap
-        return rest & (((idx == 2) & opened) | ((idx == 0) & ~opened))
+        speed = obs[:, qvel.start] - obs[:, qvel.start + 1]
+        rest = speed.abs() < sense.rest_speed  # both fingers moving alike: the hand moves
+        opening = torch.where(rest, gap >= sense.open_gap, speed > 0)
+        return ((idx == 2) & opening) | ((idx == 0) & ~opening)
 
     return changes
 

@@ -46,15 +46,15 @@ class ObsField:
 @dataclass(frozen=True)
 class GripperSense:
     """Where a task's observation shows its gripper's state, for HIL-SERL's grasp penalty:
-    two finger positions (their gap, first minus second) and their speeds. At rest (every
-    finger speed under ``rest_speed``) the gripper is open from a gap of ``open_gap`` on,
-    else closed (shut, or closed on an object); moving, it is neither.
+    two finger positions (their gap, first minus second) and their speeds. At rest (the
+    gap's speed under ``rest_speed``) the gripper is open from a gap of ``open_gap`` on,
+    else closed (shut, or closed on an object); moving, it is opening or closing.
 
     Args:
         qpos: the finger positions' observation field.
         qvel: the finger speeds' field.
         open_gap: the smallest gap of an open gripper.
-        rest_speed: the finger speed under which the fingers are at rest.
+        rest_speed: the gap's speed under which the fingers are at rest.
     """
 
     qpos: str

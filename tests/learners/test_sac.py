@@ -281,21 +281,24 @@ def test_a_grasp_critic_updates_online_and_survives_a_state_dict_round_trip():
 
 def test_the_grasp_penalty_costs_the_commands_that_change_the_grippers_state():
     """gym-hil's rule read off the observation: close while open, open while closed (shut or
-    on an object), at rest; a moving gripper and "hold" cost nothing. The grasp critic's
-    target carries the penalty, the arm critics' does not."""
+    on an object), and a command against the fingers' motion; "hold" costs nothing. The
+    grasp critic's target carries the penalty, the arm critics' does not."""
     from learners.sac import grasp_loss, gripper_changes, td_target
     from robot_io.tasks import get_task
 
     spec = get_task("stack")
     sl = spec.obs_slices()
     changes = gripper_changes(spec.gripper, sl)
-    obs = torch.zeros(7, spec.obs_dim)
-    gaps = [0.079, 0.079, 0.079, 0.040, 0.040, 0.002, 0.060]  # open x3, on a cube x2, shut, moving
+    obs = torch.zeros(9, spec.obs_dim)
+    # open x3, on a cube x2, shut, closing x2, opening
+    gaps = [0.079, 0.079, 0.079, 0.040, 0.040, 0.002, 0.060, 0.060, 0.060]
     for i, g in enumerate(gaps):
         obs[i, sl["robot0_gripper_qpos"]] = torch.tensor([g / 2, -g / 2])
-    obs[6, sl["robot0_gripper_qvel"]] = torch.tensor([-0.03, 0.03])
-    idx = torch.tensor([2, 0, 1, 0, 2, 0, 0])  # close, open, hold, open, close, open, open
-    assert changes(obs, idx).tolist() == [True, False, False, True, False, True, False]
+    obs[6:8, sl["robot0_gripper_qvel"]] = torch.tensor([-0.03, 0.03])
+    obs[8, sl["robot0_gripper_qvel"]] = torch.tensor([0.03, -0.03])
+    idx = torch.tensor([2, 0, 1, 0, 2, 0, 0, 2, 2])  # close, open, hold, open, close, open, ...
+    want = [True, False, False, True, False, True, True, False, True]
+    assert changes(obs, idx).tolist() == want
 
     n = len(idx)
     batch = Batch(obs=obs, action=torch.cat([torch.zeros(n, spec.action_dim - 1),
