@@ -97,8 +97,9 @@ class SACConfig(Config):
     gripper output otherwise sits near 0 after RL and flips sign from step to step (measured
     on stack: 11-20 flips an episode against BC's 3.4), and a robosuite gripper follows the
     sign. Needs a task whose last action is named ``gripper``. Off by default: on stack's
-    one probe so far (journal 2026-12-20) the greedy command flipped as often (9.1 an episode
-    at 10k env steps); HIL-SERL adds a grasp penalty for that, not built here."""
+    probes (journal 2026-12-20) the greedy command flipped as often (9.1 an episode at 10k
+    env steps), with ``grasp_penalty`` -0.02 6.9 times, and both probes ended below the
+    defaults' (0.10 and 0.00 of 20 at 12k env steps against 0.20)."""
     gripper_margin: float = Field(0.05, ge=0, le=10)
     """DQfD's large-margin loss on the offline rows (Hester et al. 2018), ``max_g [Q(s, g) +
     margin * (g != g_demo)] - Q(s, g_demo)``: the demonstrated (or the human's) command
