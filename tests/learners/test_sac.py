@@ -219,8 +219,8 @@ def test_the_grasp_critic_learns_double_dqn_targets_and_its_margin_ranks_the_dem
     only; the grasp critic's TD target takes the next command from the online head and its
     value from the target head (double DQN); after BC pre-training with the margin the
     greedy gripper repeats the demonstrated command on states it has not seen."""
+    from learners.grasp import grasp_loss
     from learners.networks import GRIPPER_COMMANDS, HybridActor, gripper_index
-    from learners.sac import grasp_loss
 
     torch.manual_seed(0)
     sac = SAC(OBS, ACT, SACConfig(gripper_critic=True, hidden=(64, 64), critic_lr=1e-3))
@@ -283,7 +283,8 @@ def test_the_grasp_penalty_costs_the_commands_that_change_the_grippers_state():
     """gym-hil's rule read off the observation: close while open, open while closed (shut or
     on an object), and a command against the fingers' motion; "hold" costs nothing. The
     grasp critic's target carries the penalty, the arm critics' does not."""
-    from learners.sac import grasp_loss, gripper_changes, td_target
+    from learners.grasp import grasp_loss, gripper_changes
+    from learners.sac import td_target
     from robot_io.tasks import get_task
 
     spec = get_task("stack")
