@@ -305,23 +305,30 @@ def medians(results: list[dict]) -> str:
         rs = [r for r in results if r["system"] == system]
         if not rs:
             continue
-        steps, mins, censored = [], [], False
+        steps, mins = [], []
         for r in rs:
+            if r["status"] == "failed" and not r.get("curve"):
+                continue  # no evaluation to count (its row says why)
             s90, m90 = to_90(r.get("curve") or [])
-            if s90 is None:  # never at 90%: at least the whole run
-                censored = True
+            short = s90 is None  # never at 90%: at least the whole run
+            if short:
                 s90, m90 = r.get("env_steps") or 0, r["wall_s"] / 60
-            steps.append(s90)
-            mins.append(m90)
+            steps.append((s90, short))
+            mins.append((m90, short))
         fins = [c["success_rate"] for r in rs for c in r.get("curve") or []
                 if c.get("final") and c.get("success_rate") is not None]  # fmt: skip
         sps = [r["actor_steps_per_s"] for r in rs if r.get("actor_steps_per_s")]
-        mark = "> " if censored else ""
 
         def med(xs, fmt):
             return "-" if not xs else format(statistics.median(xs), fmt)
 
-        lines.append(f"| {system} | {len(rs)} | {mark}{med(steps, '.0f')} | {mark}{med(mins, '.1f')} | "
+        def med_c(xs, fmt):  # the lower median of (value, short); '>' where it is a bound
+            if not xs:
+                return "-"
+            v, short = sorted(xs)[(len(xs) - 1) // 2]
+            return ("> " if short else "") + format(v, fmt)
+
+        lines.append(f"| {system} | {len(rs)} | {med_c(steps, '.0f')} | {med_c(mins, '.1f')} | "
                      f"{med([100 * f for f in fins], '.0f')} | {med(sps, '.2f')} |")  # fmt: skip
     return "\n".join(lines)
 
