@@ -294,11 +294,23 @@ def plot(results: list[dict], path: Path) -> Path:
     return path
 
 
+def _med(xs: list[float], fmt: str) -> str:
+    import statistics
+
+    return "-" if not xs else format(statistics.median(xs), fmt)
+
+
+def _med_bound(xs: list[tuple[float, bool]], fmt: str) -> str:
+    """The lower median of (value, short) pairs, marked '>' where it is a lower bound."""
+    if not xs:
+        return "-"
+    v, short = sorted(xs)[(len(xs) - 1) // 2]
+    return ("> " if short else "") + format(v, fmt)
+
+
 def medians(results: list[dict]) -> str:
     """Per system: median over seeds of env steps and minutes to 90% (a run that never got
     there counts as its whole budget, marked '>'), final success, actor env steps/s."""
-    import statistics
-
     lines = ["| system | seeds | env steps to 90% (median) | min to 90% (median) | final success "
              "% (median) | actor env steps/s (median) |", "|---|---|---|---|---|---|"]  # fmt: skip
     for system in SYSTEMS:
@@ -318,18 +330,8 @@ def medians(results: list[dict]) -> str:
         fins = [c["success_rate"] for r in rs for c in r.get("curve") or []
                 if c.get("final") and c.get("success_rate") is not None]  # fmt: skip
         sps = [r["actor_steps_per_s"] for r in rs if r.get("actor_steps_per_s")]
-
-        def med(xs, fmt):
-            return "-" if not xs else format(statistics.median(xs), fmt)
-
-        def med_c(xs, fmt):  # the lower median of (value, short); '>' where it is a bound
-            if not xs:
-                return "-"
-            v, short = sorted(xs)[(len(xs) - 1) // 2]
-            return ("> " if short else "") + format(v, fmt)
-
-        lines.append(f"| {system} | {len(rs)} | {med_c(steps, '.0f')} | {med_c(mins, '.1f')} | "
-                     f"{med([100 * f for f in fins], '.0f')} | {med(sps, '.2f')} |")  # fmt: skip
+        lines.append(f"| {system} | {len(rs)} | {_med_bound(steps, '.0f')} | {_med_bound(mins, '.1f')} | "
+                     f"{_med([100 * f for f in fins], '.0f')} | {_med(sps, '.2f')} |")  # fmt: skip
     return "\n".join(lines)
 
 

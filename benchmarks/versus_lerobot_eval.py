@@ -94,7 +94,7 @@ def blank_frames(env) -> None:
     observation keeps its ``pixels`` (the processors expect them), nothing is drawn."""
     base = env.unwrapped
     frames = [np.zeros_like(f) for f in base.render()]
-    base.render = lambda: [f for f in frames]
+    base.render = lambda: list(frames)
 
 
 def probe(env, env_proc, action_proc, n: int) -> None:

@@ -27,7 +27,7 @@ def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
         best = sac.grasp(batch.next_obs).argmax(-1, keepdim=True)
         q_next = sac.grasp_target(batch.next_obs).gather(-1, best).squeeze(-1)
         reward = batch.reward
-        if sac.cfg.grasp_penalty and sac.gripper_changes is not None:
+        if sac.cfg.grasp_penalty:  # SAC refuses a penalty without gripper_changes
             changed = sac.gripper_changes(batch.obs, idx[:, 0])
             reward = reward + sac.cfg.grasp_penalty * changed.to(reward.dtype)
         target = reward + sac.cfg.gamma * (1.0 - batch.done) * q_next

@@ -108,9 +108,10 @@ class SACConfig(Config):
     grasp_penalty: float = Field(0.0, ge=-1, le=0)
     """HIL-SERL's gripper penalty, added to the grasp critic's reward (only its) on every
     command that changes what the gripper does: close while it is open or opening, open
-    while it is closed or closing (read off the observation: ``TaskSpec.gripper``). hil-serl and gym-hil's
-    ``GripperPenaltyWrapper`` default to -0.05, LeRobot's gym-hil guide uses -0.02. 0
-    disables; needs ``gripper_critic`` and a task whose spec says where its gripper is."""
+    while it is closed or closing (read off the observation: ``TaskSpec.gripper``).
+    hil-serl and gym-hil's ``GripperPenaltyWrapper`` default to -0.05, LeRobot's gym-hil
+    guide uses -0.02. 0 disables; needs ``gripper_critic`` and a task whose spec says where
+    its gripper is."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
     """Learning rate of the actor's behaviour-cloning pre-training (BCConfig.lr), with an
     optimizer of its own so the RL phase starts with fresh Adam moments."""
