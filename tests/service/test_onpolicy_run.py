@@ -35,11 +35,12 @@ def logged_batches(path) -> list[TransitionBatch]:
     return [out[k] for k in sorted(out)]
 
 
-def replay_learner(versions: list[int], n_steps: int) -> tuple[int, int]:
-    """(trained, stale) as the learner must count them, from the versions of the steps in
-    the order it received them: the steps of its current version fill a rollout of
+def replay_learner(versions: list[int], n_steps: int) -> tuple[int, int, int]:
+    """(trained, stale, untrained) as the learner must count them, from the versions of the
+    steps in the order it received them: the steps of its current version fill a rollout of
     ``n_steps``, after which the version moves on; older ones are stale; what the last
-    rollout holds at the end of the budget is trained on too (2 steps or more)."""
+    rollout holds at the end of the budget is trained on too if it has 2 steps or more (one
+    step has no advantage to normalise), else it is left untrained."""
     version, held, trained, stale = 1, 0, 0, 0
     for v in versions:
         if v != version:
@@ -48,7 +49,7 @@ def replay_learner(versions: list[int], n_steps: int) -> tuple[int, int]:
         held += 1
         if held == n_steps:
             trained, held, version = trained + held, 0, version + 1
-    return trained + (held if held >= 2 else 0), stale
+    return (trained + held, stale, 0) if held >= 2 else (trained, stale, held)
 
 
 @pytest.mark.parametrize("wait", ["episode", "step"])
@@ -78,9 +79,9 @@ def test_a_ppo_job_trains_one_rollout_per_version_and_drops_stale_steps(tmp_path
     assert versions == sorted(versions) and len(set(versions)) > 2
 
     # the learner trained on its current version's steps only, and counted the rest stale
-    trained, stale = replay_learner(versions, N_STEPS)
+    trained, stale, untrained = replay_learner(versions, N_STEPS)
     assert (learner["trained"], learner["stale"]) == (trained, stale)
-    assert trained + stale == steps
+    assert trained + stale + untrained == steps and untrained <= 1
     if wait == "episode":
         assert stale > 0
     else:  # every version but the last chose exactly one rollout
