@@ -301,7 +301,7 @@ def test_the_teleop_page_takes_the_jobs_own_token_not_the_admin_token(tmp_path, 
 
 
 def test_stack_and_pick_place_can_jobs_run_through_the_service(tmp_path):
-    """The longer tasks end to end for a few hundred steps: their demos imported, their jobs
+    """The longer tasks end to end for 200 steps: their demos imported, their jobs
     (with the simulated human) run, the step-0 evaluation reported beside the final one."""
     from demos.dataset import record_demos
 
@@ -314,8 +314,11 @@ def test_stack_and_pick_place_can_jobs_run_through_the_service(tmp_path):
                 root = tmp_path / task
                 record_demos(task, 2, root, noise=0.05, seed=0)
                 ds = c.post("/v1/datasets", json={"path": str(root), "task": task}).json()
-                body = {**TINY, "task": task, "datasets": [ds["id"]], "steps": 250,
-                        "interventions": "scripted"}  # fmt: skip
+                # one final episode: the evaluations' full horizons (200, 250 steps) are
+                # most of the job's env steps
+                body = {**TINY, "task": task, "datasets": [ds["id"]], "steps": 200,
+                        "interventions": "scripted",
+                        "eval": {"every": 0, "episodes": 1, "final_episodes": 1}}  # fmt: skip
                 r = c.post("/v1/jobs", json=body)
                 assert r.status_code == 201, r.text
                 jobs.append(r.json()["id"])
@@ -323,7 +326,7 @@ def test_stack_and_pick_place_can_jobs_run_through_the_service(tmp_path):
                 done = wait_job(c, job_id, {"succeeded", "failed"}, timeout=900)
                 assert done["state"] == "succeeded", done
                 res = done["result"]
-                assert res["initial_eval"]["step"] == 0 and res["final_eval"]["episodes"] == 2
+                assert res["initial_eval"]["step"] == 0 and res["final_eval"]["episodes"] == 1
                 assert res["lost_transitions"] == 0
     finally:
         svc.stop()

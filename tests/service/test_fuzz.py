@@ -28,13 +28,15 @@ def test_schemathesis_finds_no_failure(tmp_path, token):
     finally:
         os.environ.pop("HILSERVE_START_JOBS")
     try:
-        # the run with a token fuzzes every route in depth; the tokenless one checks the
-        # same contract with fewer examples (the suite's time: ~4 min for 25 each)
-        examples = "25" if token else "12"
-        cmd = [ST, "--config-file", str(CONFIG), "run", "--checks", "all", "--max-examples", examples,
+        # the run with a token fuzzes every route in depth (every phase); the tokenless one
+        # checks the same contract with the coverage phase's boundary cases and the stateful
+        # links only (random fuzzing took 60 of its 110 s here and is the token run's job)
+        cmd = [ST, "--config-file", str(CONFIG), "run", "--checks", "all", "--max-examples", "25",
                "--seed", "1", "--no-color", f"{svc.url}/openapi.json"]  # fmt: skip
         if token:
             cmd += ["--header", f"Authorization: Bearer {token}"]
+        else:
+            cmd += ["--phases", "coverage,stateful"]
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
         assert p.returncode == 0, p.stdout[-6000:] + p.stderr[-2000:]
     finally:
