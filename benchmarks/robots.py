@@ -100,7 +100,10 @@ def figures(n: int, summary: dict, run_dir: Path, pacing: str) -> dict:
     # learner holds every transition with every update due (its UTD held)
     t0 = min(r["time"] - r["wall_s"] for r in eps)
     t1 = max(r["time"] for r in eps)
-    done = max(r["time"] for r in rows if r["kind"] == "event" and r["event"] == "actors done")
+    done = max(  # a job stopped before its actors were done: its last row
+        (r["time"] for r in rows if r["kind"] == "event" and r["event"] == "actors done"),
+        default=max(r["time"] for r in rows),
+    )
     wall, job_wall = t1 - t0, done - t0
     cpu = {}
     for name, h in hb.items():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 from typing import Annotated
 
@@ -88,6 +89,10 @@ def _run_job(job_id: str, cfg, out: Path, port: int | None, host: str, max_resta
         runner = JobRunner(job_id, cfg, out, port=port, host=host, max_restarts=max_restarts)
     except ValueError as e:
         fail(str(e))
+    # SIGTERM (kill, docker stop, systemd, a harness's time bound) stops the job as Ctrl-C
+    # does: processes stopped, summary written. SIGINT alone is not enough: a job started
+    # in the background of a non-interactive shell inherits SIGINT ignored.
+    signal.signal(signal.SIGTERM, lambda *_: runner.cancel.set())
     result = runner.run()
     ev = result.summary.get("final_eval") or {}
     table = Table("job", "result", "final success", "steps to 90%", "lost", "wall (s)")

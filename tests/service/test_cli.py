@@ -230,3 +230,40 @@ def test_a_job_on_any_gymnasium_env_runs_over_the_link(tmp_path):
         cfg.write_text(json.dumps(bad))
         with pytest.raises(ConfigError, match=why):
             parse_config(cfg)
+
+
+def test_sigterm_stops_a_run_started_with_sigint_ignored(tmp_path):
+    """A job launched in the background of a script inherits SIGINT ignored, so Ctrl-C's
+    signal cannot stop it; SIGTERM (kill, docker stop, a benchmark's time bound) does, the
+    way Ctrl-C would: its processes stopped, its summary written, within seconds."""
+    import signal
+    import time
+
+    cfg = tmp_path / "pendulum.json"
+    cfg.write_text(json.dumps({
+        "task": "gym:Pendulum-v1", "steps": 100_000, "reward": "dense", "pacing": "realtime",
+        "learner": {"pretrain_steps": 0, "hidden": [32, 32]},
+        "eval": {"every": 0, "episodes": 0, "final_episodes": 0},
+    }))  # fmt: skip
+    run = tmp_path / "run"
+    p = subprocess.Popen(
+        [HILSERVE, "run", "--config", str(cfg), "--out", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run / "pids.json").exists() or '"learner' not in (run / "pids.json").read_text():
+            assert p.poll() is None and time.monotonic() < deadline, "the job did not start"
+            time.sleep(0.5)
+        p.send_signal(signal.SIGINT)
+        time.sleep(3)
+        assert p.poll() is None  # ignored, as inherited
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        p.kill()
+    assert p.returncode == 1, out  # stopped before its budget: not a success
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["reason"] == "cancelled" and summary["env_steps"] < 100_000
+    assert not (run / "pids.json").exists()  # every process of the job stopped
