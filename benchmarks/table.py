@@ -12,6 +12,9 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
 - Every method gets the same 20 noisy scripted demos per task (noise 0.1, seeds 0..).
 - Resumable: a finished run (``OUT/runs/<task>_<method>_s<seed>/result.json``) is not run
   again; a job that was running when the harness stopped is waited for, not resubmitted.
+  Each finished run's result is also kept in the repository (``--record``, default
+  ``docs/results/table/<task>_<method>_s<seed>.json``, and the verified logs in its
+  ``verified.json``): a fresh clone, which has no ``OUT``, resumes from there too.
 - Per run: the final policy's success over ``--final-episodes`` on seeds no evaluation used
   (from ``FRESH_SEED_BASE``), its cycle time, the step-0 success of the pre-trained policy,
   env steps to the first evaluation >= 90% after which none falls below 80%, wall-clock, and
@@ -21,7 +24,8 @@ BC beside SAC + demos beside SAC + demos + a simulated human, through the real s
   rows' ``learner`` section and names the runs ``<task>_<method>@NAME_s<seed>``, reported as
   rows of their own beside the defaults.
 - ``--report`` runs nothing: it writes the report from every finished run under ``OUT/runs``
-  and the verified logs in ``OUT/verified.json`` (each harness run adds its own there).
+  and in the record, and the verified logs in ``OUT/verified.json`` and the record's (each
+  harness run adds its own there).
 - Writes ``OUT/results.json``, ``docs/RESULTS.md`` (``--doc``) and a PNG of the curves per
   task (``docs/img/results_<task>.png``).
 """
@@ -269,6 +273,8 @@ def main() -> None:
     ap.add_argument("--img", type=Path, default=None, help="directory of the curve PNGs")
     ap.add_argument("--report", action="store_true",
                     help="run nothing: report every finished run under OUT/runs")  # fmt: skip
+    ap.add_argument("--record", type=Path, default=Path("docs/results/table"),
+                    help="where finished runs' results are kept in the repository ('' for none)")  # fmt: skip
     ap.add_argument("--variant", default=None, help="name of an ablation (with --learner)")
     ap.add_argument("--learner", type=json.loads, default=None,
                     help="JSON merged into the SAC rows' learner section (needs --variant)")  # fmt: skip
@@ -280,8 +286,9 @@ def main() -> None:
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    record = args.record if str(args.record) not in ("", ".") else None
     if args.report:
-        results, verified = finished_runs(out), _verified(out)
+        results, verified = finished_runs(out, record), _verified(out, record)
         md = write_report(results, verified, args, img_dir=args.img or out,
                           doc_dir=args.doc.parent if args.doc else None)  # fmt: skip
         if args.doc:
@@ -305,8 +312,9 @@ def main() -> None:
                     run_dir = out / "runs" / f"{task}_{name}_s{seed}"
                     run_dir.mkdir(parents=True, exist_ok=True)
                     done = run_dir / "result.json"
-                    if done.exists():
-                        results.append(json.loads(done.read_text()))
+                    kept = record / f"{run_dir.name}.json" if record else None
+                    if done.exists() or (kept is not None and kept.exists()):
+                        results.append(json.loads((done if done.exists() else kept).read_text()))
                         continue
                     if method == "bc":
                         raw = _run_bc(task, seed, demos, run_dir, args)
@@ -317,18 +325,26 @@ def main() -> None:
                             raw = _run_job(c, task, method, seed, ds_id, run_dir, args)
                     res = summarise_run(task, method, seed, raw, args)
                     done.write_text(json.dumps(res, indent=2))
+                    if kept is not None:
+                        kept.parent.mkdir(parents=True, exist_ok=True)
+                        kept.write_text(json.dumps(res, indent=2) + "\n")
                     results.append(res)
                     print(f"[{time.strftime('%H:%M:%S')}] {run_dir.name}: final "
                           f"{res['final']['success_rate']:.2f} stable_90 {res['stable_90']} "
                           f"({res['wall_s']:.0f} s)", flush=True)  # fmt: skip
-            jobs = [r for r in results if r["task"] == task and r.get("job")]
+            # a job whose log this OUT holds (one resumed from the record may have none)
+            jobs = [r for r in results if r["task"] == task and r.get("job")
+                    and (out / "service" / "jobs" / r["job"] / "logs").is_dir()]  # fmt: skip
             if jobs and service is not None and service.proc is not None:
                 verified[task] = verify_one(out / "service", jobs[0])
     finally:
         if service is not None:
             service.close()
     (out / "results.json").write_text(json.dumps({"runs": results, "verified": verified}, indent=2))
-    (out / "verified.json").write_text(json.dumps(_verified(out) | verified, indent=2))
+    verified = _verified(out, record) | verified
+    for where in (out, record) if record else (out,):
+        where.mkdir(parents=True, exist_ok=True)
+        (where / "verified.json").write_text(json.dumps(verified, indent=2) + "\n")
     md = write_report(results, verified, args, img_dir=args.img or out,
                       doc_dir=args.doc.parent if args.doc else None)  # fmt: skip
     if args.doc:
@@ -336,15 +352,22 @@ def main() -> None:
     print(md)
 
 
-def _verified(out: Path) -> dict:
-    f = out / "verified.json"
-    return json.loads(f.read_text()) if f.exists() else {}
+def _verified(out: Path, record: Path | None = None) -> dict:
+    """The verified logs by task: the record's, then OUT's over them."""
+    found: dict = {}
+    for f in (record / "verified.json" if record else None, out / "verified.json"):
+        if f is not None and f.exists():
+            found |= json.loads(f.read_text())
+    return found
 
 
-def finished_runs(out: Path) -> list[dict]:
-    """Every finished run's result under ``OUT/runs``, by task, method, variant and seed."""
+def finished_runs(out: Path, record: Path | None = None) -> list[dict]:
+    """Every finished run's result under ``OUT/runs`` and in the record (a run in both
+    once, OUT's copy), by task, method, variant and seed."""
     order = {t: i for i, t in enumerate(TASKS)} | {m: i for i, m in enumerate(METHODS)}
-    runs = [json.loads(f.read_text()) for f in (out / "runs").glob("*/result.json")]
+    by_name = {f.stem: f for f in record.glob("*_s*.json")} if record and record.exists() else {}
+    by_name |= {f.parent.name: f for f in (out / "runs").glob("*/result.json")}
+    runs = [json.loads(f.read_text()) for f in by_name.values()]
     return sorted(runs, key=lambda r: (order[r["task"]], order[r["method"]],
                                        r.get("variant") or "", r["seed"]))  # fmt: skip
 

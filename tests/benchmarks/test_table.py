@@ -71,3 +71,23 @@ def test_the_report_reads_every_finished_run_in_order(tmp_path):
     (tmp_path / "runs" / "lift_sac_s2").mkdir()  # unfinished: no result yet
     got = [(r["task"], r["method"], r["seed"]) for r in finished_runs(tmp_path)]
     assert got == [("lift", "bc", 0), ("lift", "sac", 0), ("lift", "sac", 1), ("stack", "sac", 0)]
+
+
+def test_a_fresh_clone_reads_the_record_and_a_run_dir_wins_over_it(tmp_path):
+    import json
+
+    from benchmarks.table import _verified, finished_runs
+
+    record, out = tmp_path / "record", tmp_path / "out"
+    record.mkdir()
+    for name, seed, final in [("lift_sac_s0", 0, 0.5), ("lift_sac_s1", 1, 0.6)]:
+        (record / f"{name}.json").write_text(json.dumps(
+            {"task": "lift", "method": "sac", "seed": seed, "final": final}))  # fmt: skip
+    (record / "verified.json").write_text(json.dumps({"lift": {"job": "a", "ok": True}}))
+    assert [r["final"] for r in finished_runs(out, record)] == [0.5, 0.6]  # no OUT at all
+    assert _verified(out, record) == {"lift": {"job": "a", "ok": True}}
+    d = out / "runs" / "lift_sac_s1"
+    d.mkdir(parents=True)
+    (d / "result.json").write_text(json.dumps(
+        {"task": "lift", "method": "sac", "seed": 1, "final": 0.9}))  # fmt: skip
+    assert [r["final"] for r in finished_runs(out, record)] == [0.5, 0.9]
