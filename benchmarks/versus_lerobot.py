@@ -51,7 +51,7 @@ def record_demos_once(out: Path, n: int) -> Path:
 
 
 def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
-    """``hilserve run`` on the job below, stopped (SIGINT) at the minutes bound."""
+    """``hilserve run`` on the job below, stopped (SIGTERM) at the minutes bound."""
     from benchmarks.versus_procs import ProcMonitor
     from learners.config import JobConfig
 
@@ -106,7 +106,7 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
             p.wait(args.minutes * 60)
         except subprocess.TimeoutExpired:
             status = "stopped at the minutes bound"
-            p.send_signal(2)  # the runner stops its processes and writes its summary
+            p.send_signal(signal.SIGTERM)  # the runner stops its processes, writes its summary
             try:
                 p.wait(120)
             except subprocess.TimeoutExpired:
@@ -136,11 +136,7 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
         kill |= {"restarts": restarts, "recovered": bool(s.get("ok")) and restarts > 0}
         out["actor_kill"] = kill
     try:
-        from benchmarks.robots import figures
-
-        f = figures(1, s, job_dir, args.pacing)
-        out |= {"updates": f["updates"], "updates_per_s": f["updates_per_s"],
-                "actor_steps_per_s": f["collect_steps_per_s"], "utd": f["utd"]}  # fmt: skip
+        out |= _rates(s, job_dir, args.pacing)
     except Exception as e:  # a short or interrupted job may lack the rows these need
         out["notes"] = {"figures": repr(e)}
         eps = [r for r in rows if r.get("kind") == "episode"]
@@ -150,6 +146,29 @@ def run_hilserve(run_dir: Path, demos: Path, seed: int, args) -> dict:
             out["actor_steps_per_s"] = learner.get("transitions", 0) / max(t_b - t_a, 1e-9)
             out["updates"] = learner.get("updates")
     return out
+
+
+def _rates(summary: dict, job_dir: Path, pacing: str) -> dict:
+    """A hilserve job's learner updates and actor pace, from its summary and metrics."""
+    from benchmarks.robots import figures
+
+    f = figures(1, summary, job_dir, pacing)
+    return {"updates": f["updates"], "updates_per_s": f["updates_per_s"],
+            "actor_steps_per_s": f["collect_steps_per_s"], "utd": f["utd"]}  # fmt: skip
+
+
+def refigure(r: dict, run_dir: Path) -> dict:
+    """A hilserve run whose rates could not be read when it ended (an older harness), read
+    again from its job directory where it is still there."""
+    job = run_dir / "job"
+    if r["system"] != "hilserve" or "updates_per_s" in r or not (job / "summary.json").exists():
+        return r
+    try:
+        rates = _rates(json.loads((job / "summary.json").read_text()), job,
+                       r.get("args", {}).get("pacing", "realtime"))  # fmt: skip
+    except Exception:
+        return r
+    return {k: v for k, v in r.items() if k != "notes"} | rates
 
 
 def _kill_actor(roots, roles: dict, kill: dict, t0: float, at: float, runner) -> None:
@@ -362,7 +381,7 @@ def main() -> None:
     ap.add_argument("--max-evals", type=int, default=5, help="LeRobot checkpoints evaluated")
     ap.add_argument("--lerobot-timeout", type=float, default=None, help="hard timeout (s)")
     ap.add_argument("--start-timeout", type=float, default=180.0, help="LeRobot learner's start")
-    ap.add_argument("--grace", type=float, default=30.0, help="SIGINT -> SIGKILL (s)")
+    ap.add_argument("--grace", type=float, default=30.0, help="LeRobot: SIGINT -> SIGKILL (s)")
     ap.add_argument("--eval-timeout", type=float, default=600.0)
     ap.add_argument("--gl", default=os.environ.get("MUJOCO_GL", "egl"), help="MUJOCO_GL")
     ap.add_argument("--kill-actor-at", type=float, default=None,
@@ -375,7 +394,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.report:
         done = sorted(args.out.glob("*-s*/result.json"))
-        results = [json.loads(d.read_text()) for d in done]
+        results = [refigure(json.loads(d.read_text()), d.parent) for d in done]
         results.sort(key=lambda r: (r["seed"], SYSTEMS.index(r["system"])))
         print(report(results, args.out, args.img))
         return
