@@ -14,11 +14,15 @@ wall-clock) and ``curves.png``; with ``--speed-rounds``, the side-by-side PPO sp
 (:mod:`benchmarks.onpolicy_peers`) at the CartPole settings.
 
 The per-step variants (Q actor-critic per step, TD(lambda), Konda-Tsitsiklis) update after
-every env step of one env: a few hundred env steps/s here, so LunarLander's 1M steps take
-about an hour a run; ``--steps`` and ``--methods`` cut the table down. Resumable: a run
+every env step: with one env (CartPole, the study's form) a few hundred env steps/s here, so
+on Acrobot and LunarLander they run 8 envs, each with its own traces (``PRESETS``);
+``--steps`` and ``--methods`` cut the table down. Resumable: a run
 whose ``result.json`` exists is read back, not run again, so the table can be built over
-several invocations (one env or a few seeds at a time) and then written whole; ``--report``
-writes the table and curves of the runs finished so far without running any.
+several invocations (one env or a few seeds at a time) and then written whole; each
+finished run's result is also kept in ``docs/results/onpolicy/<env>/`` (``--record``) and
+read back from there, so a fresh clone resumes the study where the last one stopped (its
+curves included: the result holds the evaluations); ``--report`` writes the table and
+curves of the runs finished so far without running any.
 """
 
 from __future__ import annotations
@@ -86,7 +90,14 @@ PRESETS: dict[str, dict[str, dict]] = {
     },
 }  # fmt: skip
 """Per-env settings of PPO and A2C from rl-baselines3-zoo's hyperparams (shared with the SB3
-peers); the other variants run their configs' defaults on every env."""
+peers), by algo, and by method name where one variant of an algo differs; the other
+variants run their configs' defaults on every env."""
+
+PER_STEP = ("qac per step", "td(lambda) actor-critic", "konda-tsitsiklis td(1)")
+for _env in ("Acrobot-v1", "LunarLander-v3"):
+    # 8 streams (each with its own traces): ~7.5x the env steps/s of one, so the 500k and
+    # 1M budgets fit (one stream: ~300 env steps/s here, ~30 min a run on Acrobot)
+    PRESETS[_env].update({name: {"n_envs": 8} for name in PER_STEP})
 
 BUDGETS = {"CartPole-v1": 100_000, "Acrobot-v1": 500_000, "LunarLander-v3": 1_000_000}
 """Env steps per run: rl-baselines3-zoo's PPO budget on CartPole (100k) and the issue's
@@ -99,16 +110,25 @@ def method_config(name: str, env_id: str):
 
     algo, over = METHODS.get(name, (name, {}))
     cls = next(c for c in configs.ONPOLICY_CONFIGS if c.model_fields["algo"].default == algo)
-    return cls(**{**PRESETS.get(env_id, {}).get(algo, {}), **over})
+    preset = PRESETS.get(env_id, {})
+    return cls(**{**preset.get(algo, {}), **preset.get(name, {}), **over})
+
+
+def _record_path(job: dict) -> Path | None:
+    """Where the run's result is kept in the repository (``--record``), or None."""
+    if not job.get("record"):
+        return None
+    return Path(job["record"]) / job["env"] / f"{Path(job['dir']).name}.json"
 
 
 def _finished(job: dict) -> dict | None:
-    """The job's result if an earlier invocation finished it with the same budget."""
-    done = Path(job["dir"]) / "result.json"
-    if done.exists():
-        s = json.loads(done.read_text())
-        if s.get("budget") == job["steps"]:
-            return s
+    """The job's result if an earlier invocation finished it with the same budget: in its
+    run directory, or in the record (which a fresh clone has, its run directories not)."""
+    for done in (Path(job["dir"]) / "result.json", _record_path(job)):
+        if done is not None and done.exists():
+            s = json.loads(done.read_text())
+            if s.get("budget") == job["steps"]:
+                return s
     return None
 
 
@@ -137,6 +157,9 @@ def _run(job: dict) -> dict:
         "budget": job["steps"],
     }
     done.write_text(json.dumps(s, indent=2))
+    if (rec := _record_path(job)) is not None:
+        rec.parent.mkdir(parents=True, exist_ok=True)
+        rec.write_text(json.dumps(s, indent=2) + "\n")
     print(f"[{time.strftime('%H:%M:%S')}] {job['env']} {job['name']} seed {job['seed']}: "
           f"greedy {s['final'].get('greedy_mean', float('nan')):.1f} sampled "
           f"{s['final'].get('sampled_mean', float('nan')):.1f} ({s['wall_s']:.0f}s)",
@@ -224,6 +247,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--out", default="runs/bench/onpolicy")
+    ap.add_argument("--record", default="docs/results/onpolicy",
+                    help="where each finished run's result is kept (in the repository), and "
+                         "read back from: the table grows over sessions; '' for none")  # fmt: skip
     ap.add_argument("--envs", nargs="+", default=list(BUDGETS))
     ap.add_argument("--methods", default="all", help="all | comma-separated names")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -252,7 +278,7 @@ def main() -> None:
                 jobs.append({"env": env, "name": name, "seed": seed, "steps": steps,
                              "eval_every": max(steps // args.evals, 1),
                              "eval_episodes": args.eval_episodes,
-                             "final_episodes": args.final_episodes,
+                             "final_episodes": args.final_episodes, "record": args.record,
                              "dir": str(out / env / f"{name.replace(' ', '_')}_s{seed}")})  # fmt: skip
     t0 = time.time()
     if args.report:  # the finished runs only, nothing run

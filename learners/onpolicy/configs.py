@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, model_validator
 
 from robot_io.strict import Config
 
@@ -283,19 +283,41 @@ class QACConfig(OnPolicyConfig):
     the per-step form's batch of one is left as it is)."""
     episodes: int = Field(1, ge=1, le=1000)
     """Episodes per update of the per-episode form."""
+    n_envs: int = Field(1, ge=1, le=1024)
+    """Parallel envs of the per-step form, each update a batch of one step of each (1: the
+    study's single stream). The per-episode form runs one env."""
     critic_lr: float = Field(1e-2, ge=0, le=1)
     """Critic learning rate, 10x the actor's. Measured here (CartPole-v1, seed 0, the
     per-episode form with baseline): with 1e-3 the actor followed the barely trained critic's
     preference for one action and collapsed onto it (greedy return 9 at 20k env steps);
     with 1e-2, 380."""
 
+    @model_validator(mode="after")
+    def _one_env_per_episode(self):
+        if self.form == "episode" and self.n_envs != 1:
+            raise ValueError("qac's per-episode form runs one env: n_envs > 1 needs form step")
+        return self
+
     def schedule(self) -> Schedule:
         if self.form == "step":
-            return Schedule()
+            return Schedule(n_envs=self.n_envs)
         return Schedule(1, None, self.episodes, 1, 1)
 
 
-class TDLambdaACConfig(OnPolicyConfig):
+class TracedConfig(OnPolicyConfig):
+    """What the per-step variants with eligibility traces share: their env streams."""
+
+    n_envs: int = Field(1, ge=1, le=1024)
+    """Parallel envs, each with its own traces; the update after every step of all of them
+    is the mean of their traced steps. 1: the textbook's single stream (S&B; Konda and
+    Tsitsiklis). More cost about as much per update (the per-env gradients are one
+    vectorised call), so they multiply env steps per second."""
+
+    def schedule(self) -> Schedule:
+        return Schedule(n_envs=self.n_envs)
+
+
+class TDLambdaACConfig(TracedConfig):
     """Actor-critic with eligibility traces (S&B section 13.6, "Actor-Critic with Eligibility
     Traces (episodic)"), ``"algo": "td_lambda_ac"``: after every env step,
     z_w <- gamma lam_w z_w + grad V(s), z_th <- gamma lam_th z_th + I grad log pi(a|s),
@@ -319,11 +341,8 @@ class TDLambdaACConfig(OnPolicyConfig):
     critic_lr: float = Field(1e-3, ge=0, le=1)
     """Critic learning rate, 10x the actor's (S&B's examples step the critic faster)."""
 
-    def schedule(self) -> Schedule:
-        return Schedule()
 
-
-class KondaACConfig(OnPolicyConfig):
+class KondaACConfig(TracedConfig):
     """The Konda-Tsitsiklis actor-critic (Konda & Tsitsiklis 2000), ``"algo": "konda_ac"``:
     the critic Q(s, a) = V(s) + w . phi(s, a) is linear in the compatible features
     phi = grad_theta log pi(a|s) (Sutton et al. 2000), learnt by TD(lambda); the actor steps
@@ -344,9 +363,6 @@ class KondaACConfig(OnPolicyConfig):
     at 5k env steps, 1e-4 gave 123 (218 at 10k and 15k)."""
     critic_lr: float = Field(1e-3, ge=0, le=1)
     """Learning rate of V, 10x the actor's, as for TD(lambda)."""
-
-    def schedule(self) -> Schedule:
-        return Schedule()
 
 
 ONPOLICY_CONFIGS = (

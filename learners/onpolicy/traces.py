@@ -1,17 +1,22 @@
 """The per-step actor-critics with eligibility traces: TD(lambda) actor-critic and the
 Konda-Tsitsiklis actor-critic with compatible features.
 
-Both run :class:`~learners.onpolicy.algos.OnPolicy`'s update loop on one-step rollouts of one
-env; what differs is the step (:meth:`minibatch_step`): the gradients are not a loss's but
-the traces', ``z <- gamma * lambda * z + grad``, applied as ``theta <- theta + lr * delta * z``
-(written into ``.grad`` as ``-delta * z``, so SGD is exactly the textbook update and Adam
-rescales it). The traces are cleared when an episode ends.
+Both run :class:`~learners.onpolicy.algos.OnPolicy`'s update loop on one-step rollouts of
+``n_envs`` envs (1: the textbook's single stream); what differs is the step
+(:meth:`minibatch_step`): the gradients are not a loss's but the traces', one trace per env,
+``z_i <- gamma * lambda * z_i + grad_i``, applied as ``theta <- theta + lr * mean_i delta_i
+z_i`` (written into ``.grad`` as ``-mean_i delta_i z_i``, so SGD with one env is exactly the
+textbook update and Adam rescales it). An env's traces are cleared when its episode ends.
+The per-env gradients come from one batched backward (the outer-product rule for the MLP
+heads' linear layers; ``torch.func`` for anything else), so ``n_envs`` streams cost about
+one step of autograd.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch.func import functional_call, grad, vmap
 
 from learners.onpolicy import returns as R
 from learners.onpolicy.algos import Minibatch, OnPolicy, clip_or_measure
@@ -20,18 +25,107 @@ from learners.onpolicy.heads import PolicyHead
 
 
 class EligibilityTraces:
-    """Accumulating traces, one tensor per parameter: ``z <- decay * z + g``."""
+    """Accumulating traces, one tensor per parameter: ``z <- decay * z + g``; with
+    ``n_envs``, one trace per env, ``(n_envs, *p.shape)``, fed per-env gradients."""
 
-    def __init__(self, params: list[Tensor]):
-        self.z = [torch.zeros_like(p) for p in params]
+    def __init__(self, params: list[Tensor], n_envs: int | None = None):
+        lead = () if n_envs is None else (n_envs,)
+        self.z = [p.new_zeros(lead + p.shape) for p in params]
 
-    def reset(self) -> None:
-        torch._foreach_zero_(self.z)
+    def reset(self, envs: Tensor | None = None) -> None:
+        """Clear every trace, or those of the envs where the mask ``envs`` is true."""
+        if envs is None:
+            torch._foreach_zero_(self.z)
+        else:
+            for z in self.z:
+                z[envs] = 0.0
 
     def accumulate(self, grads: list[Tensor] | tuple[Tensor, ...], decay: float) -> list[Tensor]:
         torch._foreach_mul_(self.z, decay)
         torch._foreach_add_(self.z, list(grads))
         return self.z
+
+
+class _Method(nn.Module):
+    """``module.<name>(*args)`` as a forward, so :func:`torch.func.functional_call` can
+    differentiate any of a head's methods by its parameters."""
+
+    def __init__(self, module: nn.Module, name: str, out: int | None = None):
+        super().__init__()
+        self.m, self.name, self.out = module, name, out
+
+    def forward(self, *args):
+        y = getattr(self.m, self.name)(*args)
+        return y if self.out is None else y[self.out]
+
+
+def per_env_grads(module: nn.Module, method: str, *inputs: Tensor, out: int | None = None):
+    """The gradient of ``module.method(x_i...)`` (a scalar per row, or output ``out`` of a
+    tuple) by the module's parameters, for each row i of ``inputs``: a tuple of
+    ``(B, *p.shape)``, in ``module.parameters()`` order. Rows must not interact (no batch
+    statistics), as in every head here.
+
+    A module whose parameters all sit in ``nn.Linear`` layers, each called once (the MLP
+    heads), gets them from one batched backward: a linear layer's per-row gradients are the
+    outer products of its output's gradient and its input, row by row (Goodfellow 2015's
+    per-example gradient trick; Opacus computes them so). Others go through ``torch.func``
+    (a vmap of grad), which the unit tests check the first against."""
+    linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+    in_linears = {id(p) for m in linears for p in m.parameters(recurse=False)}
+    if all(id(p) in in_linears for p in module.parameters()):
+        found = _linear_grads(module, method, linears, inputs, out)
+        if found is not None:
+            return found
+    return _vmap_grads(module, method, *inputs, out=out)
+
+
+def _linear_grads(module, method, linears, inputs, out):
+    """:func:`per_env_grads` by the outer-product rule, or None when a layer ran other than
+    once on ``(B, in)`` inputs."""
+    seen: dict[nn.Module, list[tuple[Tensor, Tensor]]] = {m: [] for m in linears}
+
+    def keep(m, args, y):
+        seen[m].append((args[0], y))
+
+    hooks = [m.register_forward_hook(keep) for m in linears]
+    try:
+        with torch.enable_grad():
+            y = getattr(module, method)(*inputs)
+            y = y if out is None else y[out]
+            if any(len(v) != 1 or v[0][0].dim() != 2 for v in seen.values()):
+                return None
+            ys = [seen[m][0][1] for m in linears]
+            gys = torch.autograd.grad(y.sum(), ys, allow_unused=True)
+    finally:
+        for h in hooks:
+            h.remove()
+    per_param: dict[int, Tensor] = {}
+    for m, y_m, gy in zip(linears, ys, gys, strict=True):
+        x = seen[m][0][0].detach()
+        gy = torch.zeros_like(y_m) if gy is None else gy
+        per_param[id(m.weight)] = gy.unsqueeze(2) * x.unsqueeze(1)  # (B, out, in)
+        if m.bias is not None:
+            per_param[id(m.bias)] = gy
+    return tuple(per_param[id(p)] for p in module.parameters())
+
+
+def _vmap_grads(module: nn.Module, method: str, *inputs: Tensor, out: int | None = None):
+    """:func:`per_env_grads` by ``torch.func``: any module, one vectorised call."""
+    call = _Method(module, method, out)
+    names = [f"m.{n}" for n, _ in module.named_parameters()]
+    params = tuple(p.detach() for p in module.parameters())
+
+    def one(ps, *xs):
+        y = functional_call(call, dict(zip(names, ps, strict=True)),
+                            tuple(x.unsqueeze(0) for x in xs))  # fmt: skip
+        return y.sum()
+
+    return vmap(grad(one), in_dims=(None, *([0] * len(inputs))))(params, *inputs)
+
+
+def _mean_step(delta: Tensor, z: list[Tensor]) -> list[Tensor]:
+    """``mean_i delta_i z_i`` per parameter (``z``: per-env traces or gradients)."""
+    return [torch.tensordot(delta, x, dims=1) / len(delta) for x in z]
 
 
 def _set_grads(params: list[Tensor], grads: list[Tensor]) -> None:
@@ -49,9 +143,10 @@ class TDLambdaAC(OnPolicy):
 
     def __init__(self, cfg, *args, **kwargs):
         super().__init__(cfg, *args, **kwargs)
-        self.actor_traces = EligibilityTraces(self.actor_params)
-        self.critic_traces = EligibilityTraces(self.critic_params)
-        self.discount = 1.0  # S&B's I = gamma^t
+        n = cfg.n_envs
+        self.actor_traces = EligibilityTraces(self.actor_params, n)
+        self.critic_traces = EligibilityTraces(self.critic_params, n)
+        self.discount = torch.ones(n)  # S&B's I = gamma^t, per env
 
     def targets(self, batch):
         b = batch
@@ -60,15 +155,19 @@ class TDLambdaAC(OnPolicy):
         return delta, None
 
     def _actor_grads(self, mb: Minibatch) -> tuple[tuple[Tensor, ...], Tensor, Tensor]:
-        """(grad log pi(a|s), log pi, entropy), and the entropy's gradient added into
-        ``.grad`` of the actor's parameters (scaled by -ent_coef) when the bonus is on."""
-        logp, entropy = self.policy.log_prob_entropy(mb.obs, mb.actions)
+        """(grad log pi(a_i|s_i) per env ``(N, *p.shape)``, log pi, entropy), and the gradient
+        of the envs' mean entropy (scaled by -ent_coef) kept for the actor's ``.grad`` when
+        the bonus is on."""
+        g = per_env_grads(self.policy, "log_prob_entropy", mb.obs, mb.actions, out=0)
         ent = self.ent_coef
-        g = torch.autograd.grad(logp.sum(), self.actor_params, retain_graph=ent > 0)
         self._ent_grads = None
         if ent > 0:
-            ge = torch.autograd.grad(entropy.sum(), self.actor_params)
+            logp, entropy = self.policy.log_prob_entropy(mb.obs, mb.actions)
+            ge = torch.autograd.grad(entropy.mean(), self.actor_params)
             self._ent_grads = [-ent * x for x in ge]
+        else:
+            with torch.no_grad():
+                logp, entropy = self.policy.log_prob_entropy(mb.obs, mb.actions)
         return g, logp.detach(), entropy.detach()
 
     def _actor_update(self, step: list[Tensor]) -> None:
@@ -80,44 +179,47 @@ class TDLambdaAC(OnPolicy):
     def minibatch_step(self, mb: Minibatch) -> dict[str, Tensor]:
         c = self.cfg
         g_pi, logp, entropy = self._actor_grads(mb)
-        v = self.critic(mb.obs)
-        g_v = torch.autograd.grad(v.sum(), self.critic_params)
-        delta = mb.advantages.sum()  # one step of one env
+        g_v = per_env_grads(self.critic, "forward", mb.obs)
+        delta = mb.advantages  # one step of each env, (N,)
         z_v = self.critic_traces.accumulate(g_v, c.gamma * c.lam_critic)
-        weight = self.discount if c.discount_actor else 1.0
-        z_pi = self.actor_traces.accumulate([weight * x for x in g_pi], c.gamma * c.lam_actor)
-        self._actor_update([delta * z for z in z_pi])
-        _set_grads(self.critic_params, [-delta * z for z in z_v])
+        if c.discount_actor:
+            g_pi = [x * self.discount.view(-1, *[1] * (x.dim() - 1)) for x in g_pi]
+        z_pi = self.actor_traces.accumulate(g_pi, c.gamma * c.lam_actor)
+        self._actor_update(_mean_step(delta, z_pi))
+        _set_grads(self.critic_params, [-x for x in _mean_step(delta, z_v)])
         norm = clip_or_measure(self.params, c.max_grad_norm)
         self.opt.step()
         return _step_stats(delta, logp, entropy, norm)
 
     def update(self, batch):
         stats = super().update(batch)
-        if bool(batch.ends.any()):
-            self.reset_traces()
-        else:
-            self.discount *= self.cfg.gamma
+        ends = torch.as_tensor(batch.ends).reshape(-1).bool()
+        self.discount *= self.cfg.gamma
+        if bool(ends.any()):
+            self.reset_traces(ends)
         return stats
 
-    def reset_traces(self) -> None:
-        self.actor_traces.reset()
-        self.critic_traces.reset()
-        self.discount = 1.0
+    def reset_traces(self, envs: Tensor | None = None) -> None:
+        """Clear the traces (and I) of every env, or of those where ``envs`` is true."""
+        self.actor_traces.reset(envs)
+        self.critic_traces.reset(envs)
+        if envs is None:
+            self.discount.fill_(1.0)
+        else:
+            self.discount[envs] = 1.0
 
 
 def compatible_features(policy: PolicyHead, obs: Tensor, actions: Tensor) -> Tensor:
     """phi(s, a) = grad_theta log pi(a|s), flattened over the policy's parameters: one row
     ``(B, n_params)`` per (state, action) pair (Sutton et al. 2000; Konda & Tsitsiklis
     2000). Under pi they have zero mean, sum_a pi(a|s) phi(s, a) = grad sum_a pi(a|s) = 0."""
-    params = list(policy.parameters())
-    rows = []
-    for i in range(len(obs)):
-        logp, _ = policy.log_prob_entropy(obs[i : i + 1], actions[i : i + 1])
-        g = torch.autograd.grad(logp.sum(), params, allow_unused=True)
-        rows.append(torch.cat([(torch.zeros_like(p) if x is None else x).reshape(-1)
-                               for p, x in zip(params, g, strict=True)]))  # fmt: skip
-    return torch.stack(rows)
+    g = per_env_grads(policy, "log_prob_entropy", obs, actions, out=0)
+    return _flat(g)
+
+
+def _flat(g: tuple[Tensor, ...] | list[Tensor]) -> Tensor:
+    """Per-row gradients ``(B, *p.shape)`` as one ``(B, n_params)``."""
+    return torch.cat([x.reshape(len(x), -1) for x in g], dim=1)
 
 
 class KondaAC(TDLambdaAC):
@@ -135,7 +237,7 @@ class KondaAC(TDLambdaAC):
 
     def __init__(self, cfg, *args, **kwargs):
         super().__init__(cfg, *args, **kwargs)
-        self.w_traces = EligibilityTraces([self.w])
+        self.w_traces = EligibilityTraces([self.w], cfg.n_envs)
 
     def advantage(self, obs: Tensor, actions: Tensor) -> Tensor:
         """The compatible critic's advantage w . phi(s, a), ``(B,)``."""
@@ -144,26 +246,25 @@ class KondaAC(TDLambdaAC):
     def minibatch_step(self, mb: Minibatch) -> dict[str, Tensor]:
         c = self.cfg
         g_pi, logp, entropy = self._actor_grads(mb)
-        phi = torch.cat([x.reshape(-1) for x in g_pi])
+        phi = _flat(g_pi)  # (N, n_params)
         a_w = phi @ self.w.detach()
-        v = self.critic(mb.obs)
-        g_v = torch.autograd.grad(v.sum(), self.critic_params)
-        delta = mb.advantages.sum() - a_w
+        g_v = per_env_grads(self.critic, "forward", mb.obs)
+        delta = mb.advantages - a_w
         decay = c.gamma * c.lam
         z_v = self.critic_traces.accumulate(g_v, decay)
         (z_w,) = self.w_traces.accumulate([phi], decay)
-        self._actor_update([a_w * x for x in g_pi])
-        _set_grads(self.critic_params, [-delta * z for z in z_v])
-        self.w.grad = -delta * z_w
+        self._actor_update(_mean_step(a_w, g_pi))
+        _set_grads(self.critic_params, [-x for x in _mean_step(delta, z_v)])
+        (self.w.grad,) = [-x for x in _mean_step(delta, [z_w])]
         norm = clip_or_measure(self.params, c.max_grad_norm)
         self.opt.step()
         stats = _step_stats(delta, logp, entropy, norm)
         stats["compatible_advantage"] = a_w
         return stats
 
-    def reset_traces(self) -> None:
-        super().reset_traces()
-        self.w_traces.reset()
+    def reset_traces(self, envs: Tensor | None = None) -> None:
+        super().reset_traces(envs)
+        self.w_traces.reset(envs)
 
     def state_dicts(self) -> dict:
         d = super().state_dicts()
@@ -180,6 +281,6 @@ class KondaAC(TDLambdaAC):
 def _step_stats(delta: Tensor, logp: Tensor, entropy: Tensor, norm: Tensor) -> dict:
     d = delta.detach()
     zero = torch.zeros(())
-    return {"loss": -(d * logp).sum() + d**2, "policy_loss": -(d * logp).sum(),
-            "value_loss": d**2, "entropy": entropy.mean(), "approx_kl": zero,
-            "clip_fraction": zero, "grad_norm": norm}  # fmt: skip
+    pg, v = -(d * logp).mean(), (d * d).mean()
+    return {"loss": pg + v, "policy_loss": pg, "value_loss": v, "entropy": entropy.mean(),
+            "approx_kl": zero, "clip_fraction": zero, "grad_norm": norm}  # fmt: skip

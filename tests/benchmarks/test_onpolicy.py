@@ -27,3 +27,26 @@ def test_a_finished_run_is_read_back_and_a_new_budget_runs_again(tmp_path):
     other = _run(_job(tmp_path, 1024))
     assert other["budget"] == 1024 and other["wall_s"] != first["wall_s"]
     assert other["env_steps"] >= 1024
+
+
+def test_the_per_step_variants_run_several_streams_beyond_cartpole_only():
+    """The study's single stream where its rows were measured (CartPole), 8 envs where one
+    would not fit the budget; the per-episode Q actor-critic keeps its one env everywhere."""
+    from benchmarks.onpolicy import PER_STEP, method_config
+
+    for name in PER_STEP:
+        assert method_config(name, "CartPole-v1").schedule().n_envs == 1
+        assert method_config(name, "Acrobot-v1").schedule().n_envs == 8
+    assert method_config("qac per step", "LunarLander-v3").actor_lr == 1e-4  # its own override
+    assert method_config("qac per episode", "Acrobot-v1").schedule().n_envs == 1
+
+
+def test_a_run_kept_in_the_record_is_read_back_by_a_fresh_clone(tmp_path):
+    """The record (in the repository) outlives the run directories: a job whose directory
+    is gone is read back from it, not rerun."""
+    job = _job(tmp_path / "a", 512) | {"record": str(tmp_path / "record")}
+    first = _run(job)
+    kept = tmp_path / "record" / "CartPole-v1" / "ppo_s0.json"
+    assert json.loads(kept.read_text()) == first
+    fresh = job | {"dir": str(tmp_path / "b" / "CartPole-v1" / "ppo_s0")}
+    assert _run(fresh) == first and not (tmp_path / "b").exists()

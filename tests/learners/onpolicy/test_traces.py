@@ -124,3 +124,82 @@ def test_konda_critic_learns_by_td_lambda_on_value_and_compatible_features():
     np.testing.assert_allclose(ac.critic.net[0].bias.detach().numpy(), [0.1], rtol=1e-6)
     for p, q in zip(ac.policy.parameters(), before, strict=True):  # actor_lr 0
         torch.testing.assert_close(p.detach(), q)
+
+
+def _steps(learner, rows) -> RolloutBatch:
+    """One step of several envs at once: ``rows`` of (s, a, r, s', terminated)."""
+    parts = [_step(learner, *row) for row in rows]
+    return RolloutBatch(*(torch.cat([getattr(p, f) for p in parts], dim=1)
+                          for f in RolloutBatch._fields))  # fmt: skip
+
+
+@pytest.mark.parametrize("cls,cfg_cls", [(TDLambdaAC, TDLambdaACConfig), (KondaAC, KondaACConfig)])
+def test_several_envs_step_by_the_mean_of_their_own_traced_steps(cls, cfg_cls):
+    """With n_envs streams (SGD), an update moves the weights by the mean of what each env's
+    single-stream learner would have moved them, each env keeps its own traces, and an
+    env's traces clear when its episode ends while the others' carry on."""
+    rows = [((1.0, 0.0), 0, 1.0, (0.0, 1.0), False), ((0.5, -1.0), 1, -0.5, (1.0, 1.0), True)]
+    kw = dict(hidden=(3,), optimizer="sgd", gamma=0.9, actor_lr=0.1, critic_lr=0.1)
+
+    def make(n):
+        torch.manual_seed(0)
+        return cls(cfg_cls(n_envs=n, **kw), obs_dim=2, action_dim=2, discrete=True)
+
+    both = make(2)
+    start = [p.detach().clone() for p in both.params]
+    moved = []
+    for row in rows:
+        one = make(1)
+        one.update(_step(one, *row))
+        moved.append([p.detach() - q for p, q in zip(one.params, start, strict=True)])
+    both.update(_steps(both, rows))
+    for k, (p, q) in enumerate(zip(both.params, start, strict=True)):
+        torch.testing.assert_close(p.detach() - q, (moved[0][k] + moved[1][k]) / 2)
+    assert sum(float(m.abs().sum()) for m in moved[0]) > 0  # not a check of zero steps
+    traces = both.critic_traces.z + (both.w_traces.z if cls is KondaAC else both.actor_traces.z)
+    for z in traces:
+        assert float(z[0].abs().sum()) > 0 and float(z[1].abs().sum()) == 0
+
+
+@pytest.mark.parametrize("head", ["categorical", "value", "q"])
+def test_per_row_gradients_by_the_linear_rule_match_autograd_row_by_row(head):
+    from learners.onpolicy.heads import CategoricalHead, QHead, ValueHead
+    from learners.onpolicy.traces import _vmap_grads, per_env_grads
+
+    torch.manual_seed(0)
+    obs = torch.randn(5, 4)
+    if head == "categorical":
+        m, method, args, out = CategoricalHead(4, 3, (8, 6)), "log_prob_entropy", (obs,
+                                torch.tensor([0, 2, 1, 1, 0])), 0  # fmt: skip
+    elif head == "value":
+        m, method, args, out = ValueHead(4, (8, 6)), "forward", (obs,), None
+        m.obs_norm.set(torch.full((4,), 0.5), torch.full((4,), 2.0))
+    else:
+        m, method, args, out = QHead(4, 3, (8,)), "forward", (obs,), None
+    got = per_env_grads(m, method, *args, out=out)
+    for i in range(len(obs)):  # row i alone, by plain autograd
+        y = getattr(m, method)(*(a[i : i + 1] for a in args))
+        y = y if out is None else y[out]
+        want = torch.autograd.grad(y.sum(), list(m.parameters()))
+        for g, w in zip(got, want, strict=True):
+            torch.testing.assert_close(g[i], w, rtol=1e-5, atol=1e-6)
+    for g, w in zip(got, _vmap_grads(m, method, *args, out=out), strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+    assert all(p.grad is None for p in m.parameters())  # nothing written into .grad
+
+
+def test_a_head_with_a_parameter_outside_its_linear_layers_takes_the_vmap_path():
+    from learners.onpolicy.heads import TanhGaussianHead
+    from learners.onpolicy.traces import per_env_grads
+
+    torch.manual_seed(0)
+    m = TanhGaussianHead(4, 2, (8,))
+    obs, actions = torch.randn(3, 4), torch.rand(3, 2) * 1.8 - 0.9
+    got = per_env_grads(m, "log_prob_entropy", obs, actions, out=0)
+    names = [n for n, _ in m.named_parameters()]
+    assert "log_std" in names and len(got) == len(names)
+    for i in range(3):
+        y = m.log_prob_entropy(obs[i : i + 1], actions[i : i + 1])[0]
+        want = torch.autograd.grad(y.sum(), list(m.parameters()))
+        for g, w in zip(got, want, strict=True):
+            torch.testing.assert_close(g[i], w, rtol=1e-4, atol=1e-5)

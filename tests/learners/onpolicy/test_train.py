@@ -9,6 +9,7 @@ from pydantic import ValidationError
 
 from learners.metrics import read_metrics
 from learners.onpolicy import ONPOLICY_ALGOS, ONPOLICY_CONFIGS, PPOConfig, QACConfig
+from learners.onpolicy.configs import KondaACConfig, TDLambdaACConfig
 from learners.onpolicy.envs import GYM_TASKS, gym_task, make_env
 from learners.onpolicy.train import LEARNERS, train
 
@@ -40,8 +41,10 @@ def test_the_gym_tasks_match_gymnasium():
 
 @pytest.mark.parametrize(
     "cfg",
-    [c() for c in ONPOLICY_CONFIGS] + [QACConfig(form="step")],
-    ids=lambda c: f"{c.algo}-{getattr(c, 'form', '')}",
+    [c() for c in ONPOLICY_CONFIGS]
+    + [QACConfig(form="step")]
+    + [QACConfig(form="step", n_envs=4), TDLambdaACConfig(n_envs=4), KondaACConfig(n_envs=4)],
+    ids=lambda c: f"{c.algo}-{getattr(c, 'form', '')}-{c.schedule().n_envs}envs",
 )
 def test_every_variant_trains_a_few_hundred_steps_and_logs_its_statistics(cfg, tmp_path):
     s = train(cfg, "CartPole-v1", 300, seed=1, out_dir=tmp_path, eval_every=0, final_episodes=2,
@@ -55,6 +58,11 @@ def test_every_variant_trains_a_few_hundred_steps_and_logs_its_statistics(cfg, t
     (final,) = [r for r in rows if r["kind"] == "eval"]
     assert {"greedy_mean", "greedy_std", "sampled_mean", "sampled_std"} <= set(final)
     assert json.loads((tmp_path / "summary.json").read_text())["env_steps"] == s["env_steps"]
+
+
+def test_the_per_episode_q_actor_critic_refuses_several_envs():
+    with pytest.raises(ValidationError, match="form step"):
+        QACConfig(n_envs=2)
 
 
 def test_ppo_learns_cartpole_within_30k_env_steps():
