@@ -30,9 +30,13 @@ METHODS: dict[str, dict] = {
     "sac": {"learner": {"algo": "sac"}},
     "ppo": {"learner": {"algo": "ppo"}},
     "ppo + bc init": {"learner": {"algo": "ppo", "bc_init_steps": 5000}},
+    "ppo + bc init, std 1": {
+        "learner": {"algo": "ppo", "bc_init_steps": 5000, "bc_init_std": "keep"}
+    },
 }
 """Each method's job over the defaults (PPO's are CleanRL's continuous ones; 5,000 cloning
-steps as the results table's BC row)."""
+steps as the results table's BC row). ``ppo + bc init, std 1`` is the ablation of the cloned
+start's std: the initial std 1 kept instead of fitted to the demos (``bc_init_std``)."""
 
 
 def run_one(method: str, seed: int, demos: Path, run_dir: Path, args) -> dict:
@@ -141,7 +145,11 @@ def main() -> None:
     results = []
     for seed in args.seeds:
         for m in args.methods:
-            run_dir = args.out / "runs" / f"{m.replace(' ', '_').replace('+', 'p')}_s{seed}"
+            run_dir = (
+                args.out
+                / "runs"
+                / f"{m.replace(' ', '_').replace('+', 'p').replace(',', '')}_s{seed}"
+            )
             results.append(run_one(m, seed, demos, run_dir, args))
             r = results[-1]
             print(f"{m} seed {seed}: final {r['final']:.2f}, 90% at {r['steps_to_90']} env "

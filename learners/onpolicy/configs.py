@@ -196,6 +196,14 @@ class RobotOnPolicy(Config):
     """Demo transitions per behaviour-cloning step (:class:`learners.bc.BCConfig`'s)."""
     bc_init_lr: float = Field(3e-4, gt=0, le=1)
     """Adam learning rate of behaviour cloning (:class:`learners.bc.BCConfig`'s)."""
+    bc_init_std: Literal["fit", "keep"] = "fit"
+    """After behaviour cloning, ``fit``: the policy's log std set to the demos' spread about
+    the cloned mean (per action dim, the maximum-likelihood std of their pre-squash actions
+    ``atanh(a)``, ``a`` clipped to +-0.995; kept within [0.05, 1]), so the first rollouts act
+    near the cloned policy; ``keep``: the initial std 1 (``log_std_init`` 0, SB3's), whose
+    rollouts act mostly at random around it. No source; measured on lift (seed 0, 20 demos,
+    ``benchmarks.ppo_vs_sac``, 20-episode evaluations): from the cloned 60%, ``fit`` 25%, 15%,
+    25% at 10k, 20k, 30k env steps, ``keep`` 5%, 10%, 5%."""
     rollout_timeout_s: float = Field(10.0, gt=0, le=3600)
     """How long the learner waits for its rollout to grow before it updates on what it
     holds (``short_updates``): a robot that left the job, or hangs, would otherwise stall

@@ -200,8 +200,9 @@ class OnPolicyCore(JobCore):
     def pretrain(self, beat=None, log=None) -> None:
         """``bc_init_steps`` steps of behaviour cloning on the demos: the policy's mean action
         onto theirs (squared error in [-1, 1]) and the critic onto their discounted returns,
-        one Adam of its own (the update loop's optimizer starts fresh at the first rollout).
-        ``beat()`` every step, ``log(step, stats)`` every :data:`PRETRAIN_LOG_EVERY`."""
+        one Adam of its own (the update loop's optimizer starts fresh at the first rollout);
+        then, with ``bc_init_std`` ``fit``, the log std onto the demos' spread about the cloned
+        mean (:func:`fitted_std`, logged as ``bc_std``). ``beat()`` every step, ``log(step, stats)`` every :data:`PRETRAIN_LOG_EVERY`."""
         lc, d = self.lc, self.demos
         if self.pretrained or d is None or not len(d):
             self.pretrained = True
@@ -225,8 +226,15 @@ class OnPolicyCore(JobCore):
             opt.zero_grad(set_to_none=True)
             (bc + lc.vf_coef * v).backward()
             opt.step()
-            if log is not None and ((i + 1) % PRETRAIN_LOG_EVERY == 0 or i + 1 == lc.bc_init_steps):
-                log(i + 1, {"bc_loss": float(bc.detach()), "value_loss": float(v.detach())})
+            last = i + 1 == lc.bc_init_steps
+            stats = {"bc_loss": float(bc.detach()), "value_loss": float(v.detach())}
+            if last and lc.bc_init_std == "fit" and not policy.discrete:
+                with torch.no_grad():
+                    std = fitted_std(policy.greedy(obs), target)
+                    policy.log_std.copy_(std.log())
+                stats["bc_std"] = [round(float(x), 4) for x in std]
+            if log is not None and ((i + 1) % PRETRAIN_LOG_EVERY == 0 or last):
+                log(i + 1, stats)
         self.counters["bc_init_steps"] = lc.bc_init_steps
         self.pretrained = True
 
@@ -242,6 +250,14 @@ class OnPolicyCore(JobCore):
         if self.stats is not None and st.get("obs_stats") is not None:
             self.stats.load_state_dict(st["obs_stats"])  # the weights hold the same, set
         return st
+
+
+def fitted_std(mean_u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per action dim, the maximum-likelihood std of a Gaussian on the pre-squash actions
+    ``atanh(target)`` (``target`` in [-1, 1], clipped to +-0.995) about the means ``mean_u``,
+    kept within [0.05, 1] (1: the from-scratch std)."""
+    u = torch.atanh(target.clamp(-0.995, 0.995))
+    return (u - mean_u).pow(2).mean(0).sqrt().clamp(0.05, 1.0)
 
 
 def demo_returns(reward, done, episode, gamma: float) -> np.ndarray:

@@ -125,7 +125,7 @@ def test_behaviour_cloning_brings_the_policy_onto_the_demos_and_the_critic_onto_
     tmp_path, lift_demos
 ):
     from learners.config import JobConfig
-    from learners.onpolicy.core import OnPolicyCore, demo_returns
+    from learners.onpolicy.core import OnPolicyCore, demo_returns, fitted_std
 
     cfg = JobConfig(task="lift", steps=64, datasets=[str(lift_demos)], seed=1,
                     learner={"algo": "ppo", "n_steps": 32, "bc_init_steps": 400,
@@ -148,8 +148,23 @@ def test_behaviour_cloning_brings_the_policy_onto_the_demos_and_the_critic_onto_
     bc1, v1 = errors()
     assert core.pretrained and logged[-1] == 400
     assert bc1 < 0.5 * bc0 and v1 < 0.5 * v0, (bc0, bc1, v0, v1)
+    # the std fitted to the demos' spread about the cloned mean, below the initial 1
+    with torch.no_grad():
+        fitted = fitted_std(policy.greedy(obs), target.float())
+    torch.testing.assert_close(policy.log_std.detach().exp(), fitted)
+    assert fitted.min() < 0.5 and fitted.max() <= 1.0, fitted
     # the demos' statistics standardise the observations from the start
     torch.testing.assert_close(policy.obs_norm.loc, obs.mean(0), atol=1e-4, rtol=1e-4)
+
+
+def test_the_fitted_std_is_the_spread_of_the_pre_squash_actions_about_the_mean():
+    from learners.onpolicy.core import fitted_std
+
+    mean = torch.tensor([[0.2, -1.0, 0.0], [0.2, -1.0, 0.0]])
+    u = mean + torch.tensor([[0.1, 0.3, 5.0], [-0.1, -0.3, -5.0]])
+    got = fitted_std(mean, torch.tanh(u))
+    # the third dim's actions saturate (tanh(+-5) clipped to +-0.995): kept at most 1
+    torch.testing.assert_close(got, torch.tensor([0.1, 0.3, 1.0]))
 
 
 def test_discounted_demo_returns_end_at_each_episode():
