@@ -202,7 +202,8 @@ class OnPolicyCore(JobCore):
         onto theirs (squared error in [-1, 1]) and the critic onto their discounted returns,
         one Adam of its own (the update loop's optimizer starts fresh at the first rollout);
         then, with ``bc_init_std`` ``fit``, the log std onto the demos' spread about the cloned
-        mean (:func:`fitted_std`, logged as ``bc_std``). ``beat()`` every step, ``log(step, stats)`` every :data:`PRETRAIN_LOG_EVERY`."""
+        mean (:func:`fitted_std`, logged as ``bc_std``). ``beat()`` every step,
+        ``log(step, stats)`` every :data:`PRETRAIN_LOG_EVERY` and at the last."""
         lc, d = self.lc, self.demos
         if self.pretrained or d is None or not len(d):
             self.pretrained = True
@@ -227,13 +228,15 @@ class OnPolicyCore(JobCore):
             (bc + lc.vf_coef * v).backward()
             opt.step()
             last = i + 1 == lc.bc_init_steps
-            stats = {"bc_loss": float(bc.detach()), "value_loss": float(v.detach())}
-            if last and lc.bc_init_std == "fit" and not policy.discrete:
+            fit = last and lc.bc_init_std == "fit" and not policy.discrete
+            if fit:
                 with torch.no_grad():
                     std = fitted_std(policy.greedy(obs), target)
                     policy.log_std.copy_(std.log())
-                stats["bc_std"] = [round(float(x), 4) for x in std]
             if log is not None and ((i + 1) % PRETRAIN_LOG_EVERY == 0 or last):
+                stats = {"bc_loss": float(bc.detach()), "value_loss": float(v.detach())}
+                if fit:
+                    stats["bc_std"] = [round(float(x), 4) for x in std]
                 log(i + 1, stats)
         self.counters["bc_init_steps"] = lc.bc_init_steps
         self.pretrained = True
