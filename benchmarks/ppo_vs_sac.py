@@ -33,10 +33,25 @@ METHODS: dict[str, dict] = {
     "ppo + bc init, std 1": {
         "learner": {"algo": "ppo", "bc_init_steps": 5000, "bc_init_std": "keep"}
     },
+    "ppo + bc init, kl 0.02": {
+        "learner": {"algo": "ppo", "bc_init_steps": 5000, "target_kl": 0.02}
+    },
+    "ppo + bc init + demo bc": {
+        "learner": {
+            "algo": "ppo",
+            "bc_init_steps": 5000,
+            "demo_bc_coef": 0.3,
+            "demo_bc_decay": 0.95,
+        }
+    },
 }
 """Each method's job over the defaults (PPO's are CleanRL's continuous ones; 5,000 cloning
 steps as the results table's BC row). ``ppo + bc init, std 1`` is the ablation of the cloned
-start's std: the initial std 1 kept instead of fitted to the demos (``bc_init_std``)."""
+start's std: the initial std 1 kept instead of fitted to the demos (``bc_init_std``).
+``ppo + bc init, kl 0.02`` stops an update's epochs once its KL to the rollout's policy
+passes 1.5 x 0.02 (``target_kl``; SB3's rule). ``ppo + bc init + demo bc`` keeps a BC term
+on the demos in PPO's loss after cloning (``demo_bc_coef`` 0.3 ~ DAPG's lambda0 0.1 times
+the largest normalised advantage, decaying by its lambda1 0.95 an update)."""
 
 
 def run_one(method: str, seed: int, demos: Path, run_dir: Path, args) -> dict:

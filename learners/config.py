@@ -244,11 +244,13 @@ class JobConfig(Config):
                              "version: set learner.rollout_wait to episode")  # fmt: skip
         if info.field_name == "warm_start" and v:
             raise ValueError(f"{algo} learns from its own rollouts only (no warm start)")
-        if info.field_name == "datasets" and bool(v) != bool(lc.bc_init_steps):
+        uses = bool(lc.bc_init_steps) or lc.demo_bc_coef > 0
+        if info.field_name == "datasets" and bool(v) != uses:
             raise ValueError(
-                f"{algo} uses demos only to start from behaviour cloning: set "
-                "learner.bc_init_steps with datasets" if v else
-                "learner.bc_init_steps needs demos to clone: add datasets"
+                f"{algo} uses demos only for behaviour cloning: set learner.bc_init_steps "
+                "or learner.demo_bc_coef with datasets" if v else
+                "learner.bc_init_steps and learner.demo_bc_coef need demos to clone: add "
+                "datasets"
             )  # fmt: skip
         return v
 

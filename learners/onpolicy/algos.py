@@ -14,6 +14,7 @@ The loss terms are small named functions: :func:`clipped_surrogate_loss` (PPO),
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -129,6 +130,10 @@ class OnPolicy:
         self.explicit_grads = grads.supported(self)
         self.progress = 0.0
         self.num_updates = 0
+        self.aux_loss: Callable[[int], tuple[Tensor, dict[str, Tensor]]] | None = None
+        """A term its owner adds to every minibatch's loss (autograd path only): called with
+        the minibatch's size, it returns (weighted loss, named terms to log). A robot job's
+        BC term on its demos (:attr:`~learners.onpolicy.configs.RobotOnPolicy.demo_bc_coef`)."""
 
     # -- what a variant may override -------------------------------------------------------
     def make_critic(self) -> nn.Module | None:
@@ -206,16 +211,20 @@ class OnPolicy:
             v_loss = value_loss(pred, mb.returns, mb.old_values, self.value_clip_range)
         ent = entropy.mean()
         loss = pg - self.ent_coef * ent + self.cfg.vf_coef * v_loss
+        extra: dict[str, Tensor] = {}
+        if self.aux_loss is not None:
+            aux, extra = self.aux_loss(len(mb.obs))
+            loss = loss + aux
         with torch.no_grad():
             kl = ((ratio - 1.0) - log_ratio).mean()  # Schulman's k3 estimator, >= 0
             frac = ((ratio - 1.0).abs() > clip).float().mean() if clip else torch.zeros(())
         return {"loss": loss, "policy_loss": pg, "value_loss": v_loss, "entropy": ent,
-                "approx_kl": kl, "clip_fraction": frac}  # fmt: skip
+                "approx_kl": kl, "clip_fraction": frac, **extra}  # fmt: skip
 
     def minibatch_step(self, mb: Minibatch) -> dict[str, Tensor]:
         """Loss, backward (or the hand-written gradients), global gradient-norm clip,
         optimizer step; the loss terms out."""
-        if self.explicit_grads:
+        if self.explicit_grads and self.aux_loss is None:
             adv = normalize(mb.advantages) if self.cfg.normalize_advantage else mb.advantages
             terms, gs = grads.minibatch_grads(self, mb, adv)
             for p, g in zip(self.params, gs, strict=True):

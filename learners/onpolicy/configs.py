@@ -204,6 +204,19 @@ class RobotOnPolicy(Config):
     rollouts act mostly at random around it. No source; measured on lift (seed 0, 20 demos,
     ``benchmarks.ppo_vs_sac``, 20-episode evaluations): from the cloned 60%, ``fit`` 25%, 15%,
     25% at 10k, 20k, 30k env steps, ``keep`` 5%, 10%, 5%."""
+    demo_bc_coef: float = Field(0.0, ge=0, le=100)
+    """Weight of a behaviour-cloning term on the demos (``datasets``) in every minibatch's
+    loss, times ``demo_bc_decay`` to the power of the updates done: the negative
+    log-likelihood of a demo minibatch's actions under the policy, as many demo steps as the
+    minibatch has rollout steps. The demos hold the policy near them while its own rollouts
+    are poor, and let go as training goes on: DAPG's augmented policy gradient (Rajeswaran et
+    al. 2018: lambda0 0.1 times the largest advantage, lambda1 0.95 an iteration) in PPO's
+    loss. A likelihood, not the squared error of ``bc_init_steps``: with the small std of a
+    cloned start the policy gradient grows as 1/std^2 and a squared error's pull is lost
+    beside it (measured on lift, weight 1: the demos' squared error 0.04 -> 0.46 in the
+    second update). 0: none (CleanRL's PPO)."""
+    demo_bc_decay: float = Field(0.95, gt=0, le=1)
+    """The BC term's factor per update (DAPG's lambda1: 0.95). 1: a constant weight."""
     rollout_timeout_s: float = Field(10.0, gt=0, le=3600)
     """How long the learner waits for its rollout to grow before it updates on what it
     holds (``short_updates``): a robot that left the job, or hangs, would otherwise stall

@@ -139,6 +139,11 @@ class OnPolicyCore(JobCore):
             self.stats.update(self.demos.obs)
             self._set_obs_norm()
         self.pretrained = not lc.bc_init_steps  # behaviour cloning first, if asked
+        if lc.demo_bc_coef > 0 and self.demos is not None and len(self.demos):
+            self._demo_gen = torch.Generator().manual_seed(cfg.seed + 1)
+            obs, target = self.demo_targets()
+            self._demo_tensors = obs, torch.atanh(target.clamp(-DEMO_CLIP, DEMO_CLIP))
+            self.algo.aux_loss = self.demo_bc
         for k in ("transitions", "trained", "stale", "updates", "short_updates"):
             self.counters[k] += 0  # in every heartbeat from the start
         if resume and (ckpt := latest_checkpoint(self.out / "checkpoints")) is not None:
@@ -196,6 +201,37 @@ class OnPolicyCore(JobCore):
         self.counters["trained"] += n
         return {**stats, "rollout": n, **self.episodes.percentiles()}
 
+    # -- behaviour cloning on the demos -----------------------------------------------------
+    def demo_targets(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The demos' observations and their actions mapped onto the policy's [-1, 1]."""
+        policy, d = self.algo.policy, self.demos
+        low, high = policy.low, policy.high
+        target = 2 * (torch.as_tensor(d.action, dtype=torch.float32) - low) / (high - low) - 1
+        return torch.as_tensor(d.obs, dtype=torch.float32), target.clamp(-1, 1)
+
+    def bc_loss(self, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Squared error of the policy's mean action (squashed) to ``target``, summed over
+        action dims, averaged over rows (:mod:`learners.bc`'s)."""
+        return (torch.tanh(self.algo.policy.greedy(obs)) - target).pow(2).sum(-1).mean()
+
+    @property
+    def demo_bc_weight(self) -> float:
+        """``demo_bc_coef`` x ``demo_bc_decay`` ** updates done."""
+        return self.lc.demo_bc_coef * self.lc.demo_bc_decay**self.updates
+
+    def demo_bc(self, n: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The weighted BC term on ``n`` demo steps drawn at random, for a minibatch's loss
+        (:attr:`~learners.onpolicy.configs.RobotOnPolicy.demo_bc_coef`): the demo actions'
+        negative log-likelihood under the policy (their pre-squash ``atanh(a)``, ``a``
+        clipped to +-:data:`DEMO_CLIP`), whose gradient has the scale of the policy
+        gradient's own (both grow as 1/std^2 when the std shrinks)."""
+        obs, u = self._demo_tensors
+        idx = torch.randint(len(obs), (n,), generator=self._demo_gen)
+        logp, _ = self.algo.policy.log_prob_entropy(obs[idx], u[idx])
+        nll = -logp.mean()
+        w = self.demo_bc_weight
+        return w * nll, {"demo_nll": nll.detach(), "demo_bc_weight": torch.tensor(w)}
+
     # -- behaviour cloning before the first rollout ------------------------------------------
     def pretrain(self, beat=None, log=None) -> None:
         """``bc_init_steps`` steps of behaviour cloning on the demos: the policy's mean action
@@ -209,10 +245,7 @@ class OnPolicyCore(JobCore):
             self.pretrained = True
             return
         policy, critic = self.algo.policy, self.algo.critic
-        obs = torch.as_tensor(d.obs, dtype=torch.float32)
-        low, high = policy.low, policy.high
-        target = 2 * (torch.as_tensor(d.action, dtype=torch.float32) - low) / (high - low) - 1
-        target = target.clamp(-1, 1)
+        obs, target = self.demo_targets()
         returns = torch.as_tensor(demo_returns(d.reward, d.done, d.episode_index, lc.gamma),
                                   dtype=torch.float32)  # fmt: skip
         params = list(policy.net.parameters()) + list(critic.parameters())
@@ -222,7 +255,7 @@ class OnPolicyCore(JobCore):
             if beat is not None:
                 beat()
             idx = torch.randint(len(obs), (min(lc.bc_init_batch, len(obs)),), generator=gen)
-            bc = (torch.tanh(policy.greedy(obs[idx])) - target[idx]).pow(2).sum(-1).mean()
+            bc = self.bc_loss(obs[idx], target[idx])
             v = (critic(obs[idx]) - returns[idx]).pow(2).mean()
             opt.zero_grad(set_to_none=True)
             (bc + lc.vf_coef * v).backward()
@@ -255,11 +288,16 @@ class OnPolicyCore(JobCore):
         return st
 
 
+DEMO_CLIP = 0.995
+"""Demo actions in [-1, 1] are clipped to this before ``atanh`` (a saturated gripper command
+would be infinite): at most +-3.0 before the squash."""
+
+
 def fitted_std(mean_u: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per action dim, the maximum-likelihood std of a Gaussian on the pre-squash actions
-    ``atanh(target)`` (``target`` in [-1, 1], clipped to +-0.995) about the means ``mean_u``,
-    kept within [0.05, 1] (1: the from-scratch std)."""
-    u = torch.atanh(target.clamp(-0.995, 0.995))
+    ``atanh(target)`` (``target`` in [-1, 1], clipped to +-:data:`DEMO_CLIP`) about the means
+    ``mean_u``, kept within [0.05, 1] (1: the from-scratch std)."""
+    u = torch.atanh(target.clamp(-DEMO_CLIP, DEMO_CLIP))
     return (u - mean_u).pow(2).mean(0).sqrt().clamp(0.05, 1.0)
 
 

@@ -40,6 +40,10 @@ def test_defaults_and_a_round_trip(tmp_path):
             {"learner": {"algo": "ppo", "bc_init_steps": 10}},
             "datasets: Value error, learner.bc_init",
         ),
+        (
+            {"learner": {"algo": "ppo", "demo_bc_coef": 1.0}},
+            "datasets: Value error, learner.bc_init_steps and learner.demo_bc_coef need demos",
+        ),
         ({"learner": {"algo": "ppo"}, "warm_start": ["j"]}, "warm_start: Value error, ppo learns"),
         ({"learner": {"algo": "a2c"}, "pacing": "realtime"}, "pacing: Value error, a realtime"),
         ({"learner": {"algo": "reinforce"}}, "learner:"),

@@ -88,7 +88,8 @@ def test_train_ppo_from_behaviour_cloning_of_demos(tmp_path, lift_demos):
     assert state["obs_norm.loc"].abs().sum() > 0 and (state["obs_norm.scale"] != 1).any()
     p = _run("train", "--algo", "ppo", "--task", "lift", "--steps", "100", "--out",
              str(tmp_path / "r2"), "--bc-init-steps", "10", check=False)  # fmt: skip
-    assert p.returncode != 0 and "learner.bc_init_steps needs demos" in p.stdout + p.stderr
+    said = " ".join((p.stdout + p.stderr).split())  # the console wraps long lines
+    assert p.returncode != 0 and "learner.bc_init_steps and learner.demo_bc_coef need" in said
 
 
 def _write_cfg(tmp_path, **over):

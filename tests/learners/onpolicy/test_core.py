@@ -172,3 +172,32 @@ def test_discounted_demo_returns_end_at_each_episode():
 
     got = demo_returns([0, 1, 0, 0, 1], [0, 1, 0, 0, 0], [0, 0, 1, 1, 1], 0.5)
     np.testing.assert_allclose(got, [0.5, 1.0, 0.25, 0.5, 1.0])
+
+
+def test_the_demo_bc_term_pulls_the_policy_onto_the_demos_with_a_decaying_weight(
+    tmp_path, lift_demos
+):
+    from learners.config import JobConfig
+    from learners.onpolicy.core import OnPolicyCore
+
+    cfg = JobConfig(task="lift", steps=640, datasets=[str(lift_demos)], seed=1,
+                    learner={"algo": "ppo", "n_steps": 32, "minibatches": 2, "epochs": 4,
+                             "actor_lr": 3e-3, "demo_bc_coef": 10.0, "demo_bc_decay": 0.5})  # fmt: skip
+    core = OnPolicyCore(cfg, tmp_path, resume=False)
+    obs, target = core.demo_targets()
+
+    def error():
+        with torch.no_grad():
+            return float(core.bc_loss(obs, target))
+
+    before, weights, nll = error(), [], []
+    for k in range(3):  # rollouts of random steps: only the BC term points at the demos
+        r = rows(list(range(32)), obs_dim=core.spec.obs_dim, action_dim=core.spec.action_dim,
+                 seed=10 + k)  # fmt: skip
+        core.add(0, **r)
+        stats = core.update()
+        weights.append(stats["demo_bc_weight"])
+        nll.append(stats["demo_nll"])
+    assert weights == [10.0, 5.0, 2.5]
+    assert nll[2] < nll[0] - 1.0, nll  # the demos' likelihood rises
+    assert error() < 0.5 * before, (before, error())  # and the mean action moves onto them
