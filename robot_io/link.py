@@ -141,6 +141,12 @@ def zenoh_config(
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "peer":
         conf.insert_json5("timestamping/enabled", "true")
+        # of two peers that learn of each other, only the one with the greater zenoh id dials:
+        # when both did, with credentials, a pair sometimes ended with no link between them
+        # and the router not relaying either (measured: 5 of 30 robot-actor pairs never
+        # matched in 10 s; 0 of 90 with this)
+        conf.insert_json5("scouting/gossip/autoconnect_strategy",
+                          '{"peer": {"to_router": "always", "to_peer": "greater-zid"}}')  # fmt: skip
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))

@@ -58,14 +58,20 @@ def test_each_role_puts_only_on_its_own_keys(job_router, peer):
     actor.declare_subscriber(keys.policy, count("policy"))
     learner.declare_subscriber(keys.transitions, count("transitions"))
     robot.declare_queryable(keys.reset(0), lambda q: (q.reply(q.key_expr, b"obs"), q.drop()))
-    time.sleep(1.0)
+    own = [(actor, keys.cmd(0)), (actor, keys.transitions_of(0)), (learner, keys.policy),
+           (human, keys.teleop(0)), (teleop, keys.teleop(0))]  # fmt: skip
+    pubs = [s.declare_publisher(k) for s, k in own]
+    reset = actor.declare_querier(keys.reset(0), timeout=5)
+    # each sender knows of its receiver before it sends (a loaded machine's peers take a
+    # while to exchange their declarations; a fixed sleep was sometimes too short)
+    deadline = time.monotonic() + 20
+    while not all(x.matching_status.matching for x in (*pubs, reset)):
+        assert time.monotonic() < deadline, [x.matching_status.matching for x in (*pubs, reset)]
+        time.sleep(0.05)
     # their own: each arrives
-    actor.put(keys.cmd(0), b"ok")
-    actor.put(keys.transitions_of(0), b"ok")
-    learner.put(keys.policy, b"ok")
-    human.put(keys.teleop(0), b"ok")
-    teleop.put(keys.teleop(0), b"ok")
-    assert [r.ok is not None for r in actor.get(keys.reset(0), timeout=5)] == [True]
+    for pub in pubs:
+        pub.put(b"ok")
+    assert [r.ok is not None for r in reset.get()] == [True]
     # another role's: dropped at the router
     for s in (human, learner, teleop):
         s.put(keys.cmd(0), b"forged")
@@ -76,6 +82,29 @@ def test_each_role_puts_only_on_its_own_keys(job_router, peer):
     learner.put(keys.teleop(0), b"forged")
     time.sleep(1.0)
     assert got == {"cmd": 1, "transitions": 1, "policy": 1, "teleop": 2}, got
+
+
+def test_a_robot_and_its_actor_as_peers_with_credentials_find_each_other_every_time(tmp_path):
+    """Two peers that learn of each other through the router both used to dial: with
+    credentials, about one pair in five then had no link and no relay, for good."""
+    auth = JobAuth(tmp_path / "credentials", "secure", num_robots=1)
+    keys = Keys("secure")
+    for attempt in range(8):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        router = open_router(endpoint, creds=auth.router())
+        robot = open_session(endpoint, peer=True, creds=auth.credentials("robot-0"))
+        actor = open_session(endpoint, peer=True, creds=auth.credentials("actor-0"))
+        try:
+            robot.declare_subscriber(keys.cmd(0), lambda s: None)
+            pub = actor.declare_publisher(keys.cmd(0))
+            deadline = time.monotonic() + 10
+            while not pub.matching_status.matching:
+                assert time.monotonic() < deadline, f"pair {attempt} never matched"
+                time.sleep(0.02)
+            assert len(list(actor.info.peers_zid())) == 1  # the direct link, not a relay
+        finally:
+            for s in (actor, robot, router):
+                s.close()
 
 
 def test_every_user_has_grants_and_the_rules_deny_by_default(job_router):
