@@ -131,7 +131,10 @@ def plot(results: list[dict], path: Path) -> None:
         label = r["method"] if r["seed"] == min(x["seed"] for x in results) else None
         axes[0].plot(steps, sr, color=colors[r["method"]], label=label, alpha=0.8)
         axes[1].plot(mins, sr, color=colors[r["method"]], alpha=0.8)
-    axes[0].set(xlabel="env steps", ylabel="success rate", xscale="symlog", ylim=(-0.02, 1.02))
+    ends = [r["curve"][-1][0] for r in results if r["curve"] and r["curve"][-1][0] > 0]
+    wide = bool(ends) and max(ends) > 3 * min(ends)  # runs of very different lengths
+    axes[0].set(xlabel="env steps", ylabel="success rate", xscale="symlog" if wide else "linear",
+                ylim=(-0.02, 1.02))  # fmt: skip
     axes[1].set(xlabel="minutes of training (evaluations left out)", ylim=(-0.02, 1.02))
     for ax in axes:
         ax.axhline(0.9, color="grey", lw=0.5, ls="--")

@@ -214,7 +214,9 @@ class RobotOnPolicy(Config):
     loss. A likelihood, not the squared error of ``bc_init_steps``: with the small std of a
     cloned start the policy gradient grows as 1/std^2 and a squared error's pull is lost
     beside it (measured on lift, weight 1: the demos' squared error 0.04 -> 0.46 in the
-    second update). 0: none (CleanRL's PPO)."""
+    second update). Measured on lift (``benchmarks.ppo_vs_sac``, 3 seeds, 30k env steps,
+    after 5,000 cloning steps): 0.3 with decay 0.95 ended at 90 / 90 / 85% (90% reached on
+    two seeds), 0 at 25 / 85 / 5%. 0: none, the default (CleanRL's PPO)."""
     demo_bc_decay: float = Field(0.95, gt=0, le=1)
     """The BC term's factor per update (DAPG's lambda1: 0.95). 1: a constant weight."""
     rollout_timeout_s: float = Field(10.0, gt=0, le=3600)
