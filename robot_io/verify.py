@@ -7,11 +7,18 @@ observation vectors, and any disagreement of reward, success and termination, is
 episode. A lockstep run on the same MuJoCo/robosuite build gives zero up to float32 rounding;
 a large deviation means the log misses messages, was recorded on a different build or model,
 or the robot was not the simulator this code builds.
+
+Episodes are independent (each starts from its recorded seed), so ``workers`` > 1 checks them
+in that many processes, each with its own simulator; ``progress(done, total)`` is called
+with the env steps checked so far as each episode finishes.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from collections import defaultdict
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from itertools import pairwise
 
@@ -67,23 +74,74 @@ def _episodes(paths, report: VerifyReport) -> tuple[dict, dict]:
     return {k: [v[s] for s in sorted(v)] for k, v in sorted(eps.items())}, logs.job_spec or {}
 
 
-def verify_logs(paths, task: str | None = None, reward: str | None = None) -> VerifyReport:
+def verify_logs(
+    paths,
+    task: str | None = None,
+    reward: str | None = None,
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> VerifyReport:
     """Re-simulate every episode of the logs ``paths`` (one job's files); ``task`` and
-    ``reward`` default to the job spec stored in the log's metadata."""
-    from robot_io.tasks import make_env
-
+    ``reward`` default to the job spec stored in the log's metadata. ``workers`` processes
+    check episodes side by side; the report lists them in (robot, episode) order either way."""
     report = VerifyReport(files=[str(p) for p in paths], task=task or "")
     episodes, job_spec = _episodes(paths, report)
     report.task = report.task or spec_setting(job_spec, "task", "")
     if not report.task:
         raise ValueError("the log names no task (no job spec in its metadata): pass a task")
-    env = make_env(report.task, reward=reward or spec_setting(job_spec, "reward", "sparse"))
-    try:
-        for (robot, episode), obs in episodes.items():
-            report.episodes.append(_check(env, robot, episode, obs))
-    finally:
-        env.close()
+    reward = reward or spec_setting(job_spec, "reward", "sparse")
+    total, done = sum(len(o) for o in episodes.values()), 0
+    checks: dict[tuple[int, int], EpisodeCheck] = {}
+    if progress:
+        progress(0, total)
+    if workers <= 1 or len(episodes) < 2:
+        _init_worker(report.task, reward)
+        try:
+            for key, obs in episodes.items():
+                checks[key] = _check(_ENV, *key, obs)
+                done += len(obs)
+                if progress:
+                    progress(done, total)
+        finally:
+            _close_worker()
+    else:
+        ctx = mp.get_context("spawn")  # no fork: the caller may hold zenoh sessions, threads
+        n = min(workers, len(episodes))
+        with ProcessPoolExecutor(
+            n, ctx, initializer=_init_worker, initargs=(report.task, reward)
+        ) as ex:
+            futs = {ex.submit(_check_in_worker, *key, obs): (key, len(obs))
+                    for key, obs in episodes.items()}  # fmt: skip
+            for f in as_completed(futs):
+                key, steps = futs[f]
+                checks[key] = f.result()
+                done += steps
+                if progress:
+                    progress(done, total)
+    report.episodes = [checks[k] for k in episodes]
     return report
+
+
+_ENV = None
+"""This process's simulator for :func:`_check` (one per worker process)."""
+
+
+def _init_worker(task: str, reward: str) -> None:
+    global _ENV
+    from robot_io.tasks import make_env
+
+    _ENV = make_env(task, reward=reward)
+
+
+def _close_worker() -> None:
+    global _ENV
+    if _ENV is not None:
+        _ENV.close()
+        _ENV = None
+
+
+def _check_in_worker(robot: int, episode: int, obs: list[Observation]) -> EpisodeCheck:
+    return _check(_ENV, robot, episode, obs)
 
 
 def _check(env, robot: int, episode: int, obs: list[Observation]) -> EpisodeCheck:

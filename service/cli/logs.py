@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -89,15 +90,31 @@ def logs_verify(
     files: Annotated[list[Path], typer.Argument(help="MCAP files of one job.")],
     task: Annotated[str | None, typer.Option(help="Default: the job spec in the log.")] = None,
     tolerance: Annotated[float, typer.Option(help="Deviation that counts as faithful.")] = 1e-4,
+    workers: Annotated[
+        int, typer.Option(min=0, help="Processes checking episodes side by side (0: one per core).")
+    ] = 0,
 ) -> None:
     """Re-simulate every recorded episode from its seed and actions; report the largest
     deviation of the observations from the recording, per episode."""
+    from tqdm import tqdm
+
     from robot_io.verify import verify_logs
 
+    _files(files)
+    bar = tqdm(unit="step", desc="verify", unit_scale=True)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
     try:
-        rep = verify_logs(files, task=task)
+        rep = verify_logs(files, task=task, workers=workers or len(os.sched_getaffinity(0)),
+                          progress=progress)  # fmt: skip
     except ValueError as e:
         fail(str(e))
+    finally:
+        bar.close()
     t = Table("robot", "episode", "seed", "steps", "max |obs dev|", "at step", "flag diffs", "note")
     for e in rep.episodes:
         dev = "-" if e.max_obs_dev is None else f"{e.max_obs_dev:.2e}"

@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,14 @@ from mcap.reader import make_reader
 
 from demos.export import export_logs
 from demos.human import HumanConfig, SupervisorLogic
-from robot_io.messages import DecodeError, Observation, TeleopCommand, TransitionBatch, decode
+from robot_io.messages import (
+    DecodeError,
+    Observation,
+    TeleopCommand,
+    TransitionBatch,
+    decode,
+    encode,
+)
 from robot_io.tasks import EVAL_EPISODE_BASE, EVAL_SEED_BASE, make_env, train_seed_base
 from robot_io.verify import verify_logs
 from service.runner import JobRunner
@@ -118,12 +126,62 @@ def test_scripted_interventions_reach_both_buffers_and_the_log(lift_demos, tmp_p
     rep = verify_logs(summary["mcap"])
     assert len(rep.episodes) >= 3 and not any(e.problem for e in rep.episodes)
     assert rep.max_dev < 1e-5 and not any(e.flag_mismatches for e in rep.episodes)
-    out = subprocess.run([sys.executable, "-m", "service.cli", "logs", "verify", *summary["mcap"]],
+    # the CLI checks episodes in 2 processes: the same episodes, in the same order
+    out = subprocess.run([sys.executable, "-m", "service.cli", "logs", "verify", "--workers", "2",
+                          *summary["mcap"]], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"{len(rep.episodes)} episodes, largest deviation" in out.stdout, out.stdout
+    rows = [ln.split("│")[1:4] for ln in out.stdout.splitlines() if ln.count("│") > 5]
+    listed = [tuple(int(c) for c in row) for row in rows]
+    assert listed == [(e.robot, e.episode, e.seed) for e in rep.episodes]
+    # ... and one observation changed by 0.1 in a copy of the log is caught, at its step
+    tampered = tamper(summary["mcap"], tmp_path / "tampered", episode=1, step=5, by=0.1)
+    bad = {(e.robot, e.episode): e for e in verify_logs(tampered, workers=2).episodes}
+    assert bad[(0, 1)].max_obs_dev == pytest.approx(0.1, abs=1e-5) and bad[(0, 1)].worst_step == 5
+    assert all(e.max_obs_dev < 1e-5 for k, e in bad.items() if k != (0, 1))
+    out = subprocess.run([sys.executable, "-m", "service.cli", "logs", "verify", *tampered],
                          capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert out.returncode == 0 and "largest deviation" in out.stdout, out.stdout + out.stderr
+    assert out.returncode == 1 and "1 episodes deviate" in out.stdout, out.stdout + out.stderr
     # ... and the human's runs export as demonstrations
     ex = export_logs(summary["mcap"], tmp_path / "human-demos", only="interventions")
     assert ex.frames == n and ex.episodes >= 1
+
+
+def tamper(files, to, episode: int, step: int, by: float) -> list[str]:
+    """Copies of a job's MCAP files where robot 0's observation at ``step`` of ``episode``
+    has its first element moved by ``by``: everything else (metadata included) as recorded."""
+    from mcap.writer import Writer
+
+    to.mkdir()
+    out = []
+    for src in files:
+        dst = to / Path(src).name
+        with open(src, "rb") as f, open(dst, "wb") as g:
+            reader, w = make_reader(f), Writer(g)
+            w.start()
+            for m in reader.iter_metadata():
+                w.add_metadata(m.name, m.metadata)
+            schemas, channels = {}, {}
+            for schema, ch, msg in reader.iter_messages():
+                if ch.id not in channels:
+                    if schema is not None and schema.id not in schemas:
+                        schemas[schema.id] = w.register_schema(
+                            schema.name, schema.encoding, schema.data
+                        )
+                    sid = schemas[schema.id] if schema is not None else 0
+                    channels[ch.id] = w.register_channel(
+                        ch.topic, ch.message_encoding, sid, dict(ch.metadata)
+                    )
+                data = msg.data
+                if ch.topic.endswith("/robot/0/obs"):
+                    o = decode(Observation, data)
+                    if (o.episode, o.step) == (episode, step):
+                        o.obs[0] += by
+                        data = encode(o)
+                w.add_message(channels[ch.id], msg.log_time, data, msg.publish_time, msg.sequence)
+            w.finish()
+        out.append(str(dst))
+    return out
 
 
 def _expert_until(env, task_expert, seed, phase):
