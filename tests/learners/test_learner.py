@@ -15,6 +15,7 @@ from learners.inference import load_policy
 from learners.learner import Learner
 from robot_io.link import Inbox, Keys
 from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode, floats
+from tests.waiting import wait_for
 
 
 def cfg(demos):
@@ -34,15 +35,6 @@ def batch(first: int, n: int, rng) -> TransitionBatch:
         truncated=[False] * n, is_intervention=[i % 4 == 0 for i in range(n)],
         policy_version=[1] * n, episode=[0] * n, step=list(range(first, first + n)),
     )  # fmt: skip
-
-
-def wait(cond, timeout=30.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if cond():
-            return
-        time.sleep(0.02)
-    raise AssertionError("timed out")
 
 
 def run_learner(learner):
@@ -85,13 +77,15 @@ def test_weights_reach_subscribers_and_resume_keeps_the_version(link, lift_demos
     stop, th = run_learner(learner)
     first = weights.get(timeout=60)
     assert first is not None and first.version == 1 and first.transitions_seen == 0
-    wait(lambda: pub.matching_status.matching)  # the learner's subscription reached the feeder
+    wait_for(
+        lambda: pub.matching_status.matching, what="the learner's subscription"
+    )  # the learner's subscription reached the feeder
     rng = np.random.default_rng(1)
     for k in range(6):
         pub.put(encode(batch(10 * k, 10, rng)))
-    wait(lambda: learner.transitions == 60, 60)
+    wait_for(lambda: learner.transitions == 60, 60, "60 transitions")
     assert learner.counters["lost"] == 0
-    wait(lambda: learner.updates == 60 - 16 + 1 and learner.core.due() == 0, 60)
+    wait_for(lambda: learner.updates == 60 - 16 + 1 and learner.core.due() == 0, 60, "45 updates")
     time.sleep(0.3)  # idle with unpublished updates -> it publishes
     stop.set()
     th.join(30)
@@ -136,14 +130,14 @@ def test_the_best_evaluated_version_is_exported_as_policy_best(link, lift_demos,
         sent[learner.version] = {k: v.clone() for k, v in learner.sac.actor.state_dict().items()}
     actor_side = link()
     pub = actor_side.declare_publisher(keys.metrics("actor", 0))
-    wait(lambda: pub.matching_status.matching)
+    wait_for(lambda: pub.matching_status.matching, what="the learner's subscription")
     rows = [(2, 0.6, 40.0), (3, 0.4, 30.0), (99, 1.0, 20.0), (1, 0.6, 45.0)]
     for seq, (version, rate, length) in enumerate(rows, 1):
         values = {"success_rate": rate, "mean_return": rate, "mean_length": length, "episodes": 10}
         msg = Metrics(seq=seq, role="actor", row="eval", step=100 * seq,
                       values={**values, "policy_version": version})  # fmt: skip
         pub.put(encode(msg))
-    wait(lambda: learner.evals.q.qsize() == len(rows))
+    wait_for(lambda: learner.evals.q.qsize() == len(rows), what="the evaluation rows")
     learner.take_evals()
     actor, meta = load_actor(tmp_path / "policy_best")
     assert meta["selected_by"]["policy_version"] == 2

@@ -11,6 +11,7 @@ import pytest
 
 from robot_io.auth import JobAuth, grants, users
 from robot_io.link import Credentials, Keys, free_port, open_router, open_session
+from tests.waiting import wait_for
 
 
 @pytest.fixture()
@@ -62,12 +63,13 @@ def test_each_role_puts_only_on_its_own_keys(job_router, peer):
            (human, keys.teleop(0)), (teleop, keys.teleop(0))]  # fmt: skip
     pubs = [s.declare_publisher(k) for s, k in own]
     reset = actor.declare_querier(keys.reset(0), timeout=5)
+
     # each sender knows of its receiver before it sends (a loaded machine's peers take a
     # while to exchange their declarations; a fixed sleep was sometimes too short)
-    deadline = time.monotonic() + 20
-    while not all(x.matching_status.matching for x in (*pubs, reset)):
-        assert time.monotonic() < deadline, [x.matching_status.matching for x in (*pubs, reset)]
-        time.sleep(0.05)
+    def matching():  # matching_status is a snapshot: read it afresh
+        return [x.matching_status.matching for x in (*pubs, reset)]
+
+    wait_for(lambda: all(matching()), 20, lambda: f"every receiver (matching: {matching()})")
     # their own: each arrives
     for pub in pubs:
         pub.put(b"ok")
@@ -97,10 +99,7 @@ def test_a_robot_and_its_actor_as_peers_with_credentials_find_each_other_every_t
         try:
             robot.declare_subscriber(keys.cmd(0), lambda s: None)
             pub = actor.declare_publisher(keys.cmd(0))
-            deadline = time.monotonic() + 10
-            while not pub.matching_status.matching:
-                assert time.monotonic() < deadline, f"pair {attempt} never matched"
-                time.sleep(0.02)
+            wait_for(lambda p=pub: p.matching_status.matching, 10, f"pair {attempt} to match")
             assert len(list(actor.info.peers_zid())) == 1  # the direct link, not a relay
         finally:
             for s in (actor, robot, router):

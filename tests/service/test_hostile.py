@@ -26,7 +26,8 @@ from robot_io.messages import (
     encode,
 )
 from service.runner import JobRunner
-from tests.service.test_run import actor_sent, small_spec, start, wait_for
+from tests.service.test_run import actor_sent, small_spec, start
+from tests.waiting import wait_for
 
 # The strategies are drawn outside @given (``example()``): the live job is the test.
 VALUES = st.dictionaries(

@@ -15,7 +15,8 @@ import torch
 from demos.export import read_log_transitions
 from learners.checkpoint import latest_checkpoint, load_checkpoint
 from service.runner import JobRunner
-from tests.service.test_run import actor_sent, small_spec, start, wait_for
+from tests.service.test_run import actor_sent, small_spec, start
+from tests.waiting import wait_for
 
 
 def buffer_rows(storage: torch.Tensor) -> np.ndarray:

@@ -18,7 +18,8 @@ from learners.metrics import read_metrics
 from learners.onpolicy.heads import TanhGaussianHead
 from robot_io.messages import DecodeError, TransitionBatch, decode
 from service.runner import JobRunner
-from tests.service.test_run import policy_versions, start, wait_for
+from tests.service.test_run import policy_versions, start
+from tests.waiting import wait_for
 
 N_STEPS = 48
 

@@ -15,7 +15,8 @@ from learners.learner import per_actor
 from robot_io.logs import LogFiles, job_record
 from service.robots import RobotBook
 from service.runner import JobRunner
-from tests.service.test_run import small_spec, start, wait_for
+from tests.service.test_run import small_spec, start
+from tests.waiting import wait_for
 
 
 def join(runner: JobRunner, i: int, logs) -> list[subprocess.Popen]:

@@ -20,6 +20,7 @@ from robot_io.link import Credentials, Keys, open_session
 from robot_io.messages import ActionCommand, DecodeError, TransitionBatch, decode
 from service.roles import role_commands
 from service.runner import JobRunner
+from tests.waiting import wait_for
 
 
 def small_spec(demos, steps: int, **kw) -> JobConfig:
@@ -39,15 +40,6 @@ def start(runner: JobRunner):
     th = threading.Thread(target=lambda: out.setdefault("result", runner.run()), daemon=True)
     th.start()
     return th, out
-
-
-def wait_for(cond, timeout, what):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def actor_sent(runner) -> int:
