@@ -17,6 +17,7 @@ there, as a truncation: GAE never crosses them.
 from __future__ import annotations
 
 from collections import Counter
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +142,7 @@ class OnPolicyCore(JobCore):
         self.pretrained = not lc.bc_init_steps  # behaviour cloning first, if asked
         if lc.demo_bc_coef > 0 and self.demos is not None and len(self.demos):
             self._demo_gen = torch.Generator().manual_seed(cfg.seed + 1)
-            obs, target = self.demo_targets()
+            obs, target = self.demo_targets
             self._demo_tensors = obs, torch.atanh(target.clamp(-DEMO_CLIP, DEMO_CLIP))
             self.algo.aux_loss = self.demo_bc
         for k in ("transitions", "trained", "stale", "updates", "short_updates"):
@@ -202,8 +203,10 @@ class OnPolicyCore(JobCore):
         return {**stats, "rollout": n, **self.episodes.percentiles()}
 
     # -- behaviour cloning on the demos -----------------------------------------------------
+    @cached_property
     def demo_targets(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The demos' observations and their actions mapped onto the policy's [-1, 1]."""
+        """The demos' observations and their actions mapped onto the policy's [-1, 1] (once:
+        the demo term and the cloning both use them)."""
         policy, d = self.algo.policy, self.demos
         low, high = policy.low, policy.high
         target = 2 * (torch.as_tensor(d.action, dtype=torch.float32) - low) / (high - low) - 1
@@ -245,7 +248,7 @@ class OnPolicyCore(JobCore):
             self.pretrained = True
             return
         policy, critic = self.algo.policy, self.algo.critic
-        obs, target = self.demo_targets()
+        obs, target = self.demo_targets
         returns = torch.as_tensor(demo_returns(d.reward, d.done, d.episode_index, lc.gamma),
                                   dtype=torch.float32)  # fmt: skip
         params = list(policy.net.parameters()) + list(critic.parameters())

@@ -184,7 +184,7 @@ def test_the_demo_bc_term_pulls_the_policy_onto_the_demos_with_a_decaying_weight
                     learner={"algo": "ppo", "n_steps": 32, "minibatches": 2, "epochs": 4,
                              "actor_lr": 3e-3, "demo_bc_coef": 10.0, "demo_bc_decay": 0.5})  # fmt: skip
     core = OnPolicyCore(cfg, tmp_path, resume=False)
-    obs, target = core.demo_targets()
+    obs, target = core.demo_targets
 
     def error():
         with torch.no_grad():
