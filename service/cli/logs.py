@@ -85,6 +85,12 @@ def logs_export(
     )
 
 
+def _usable_cores() -> int:
+    if hasattr(os, "sched_getaffinity"):  # Linux: the cores this process may run on
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 @logs_app.command("verify")
 def logs_verify(
     files: Annotated[list[Path], typer.Argument(help="MCAP files of one job.")],
@@ -109,8 +115,7 @@ def logs_verify(
         bar.refresh()
 
     try:
-        rep = verify_logs(files, task=task, workers=workers or len(os.sched_getaffinity(0)),
-                          progress=progress)  # fmt: skip
+        rep = verify_logs(files, task=task, workers=workers or _usable_cores(), progress=progress)
     except ValueError as e:
         fail(str(e))
     finally:
