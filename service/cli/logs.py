@@ -2,17 +2,28 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
+from robot_io import cpus
 from service.cli.common import CONNECT_HELP, app, console, fail
 
 logs_app = typer.Typer(help="MCAP logs: export to LeRobot, verify by re-simulation.")
 app.add_typer(logs_app, name="logs")
+
+
+def _progress(bar):
+    """A ``progress(done, total)`` callback that moves the tqdm ``bar``."""
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    return progress
 
 
 def _files(files: list[Path]) -> None:
@@ -66,12 +77,7 @@ def logs_export(
         fail(f"--only must be interventions or successes, not {only!r}")
     _files(files)
     bar = tqdm(unit="episode", desc="export")
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-
+    progress = _progress(bar)
     try:
         rep = export_logs(files, to, only=only, task=task, overwrite=overwrite, progress=progress)
     except (ValueError, FileExistsError) as e:
@@ -83,12 +89,6 @@ def logs_export(
         f"(of {rep.source_transitions} recorded transitions)"
         + (" [yellow](the log was truncated)[/yellow]" if rep.truncated_log else "")
     )
-
-
-def _usable_cores() -> int:
-    if hasattr(os, "sched_getaffinity"):  # Linux: the cores this process may run on
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
 
 
 @logs_app.command("verify")
@@ -108,14 +108,11 @@ def logs_verify(
 
     _files(files)
     bar = tqdm(unit="step", desc="verify", unit_scale=True)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-
+    progress = _progress(bar)
     try:
-        rep = verify_logs(files, task=task, workers=workers or _usable_cores(), progress=progress)
+        rep = verify_logs(
+            files, task=task, workers=workers or len(cpus.available()), progress=progress
+        )
     except ValueError as e:
         fail(str(e))
     finally:
