@@ -95,15 +95,17 @@ def verify_logs(
     if progress:
         progress(0, total)
     if workers <= 1 or len(episodes) < 2:
-        _init_worker(report.task, reward)
+        from robot_io.tasks import make_env
+
+        env = make_env(report.task, reward=reward)
         try:
             for key, obs in episodes.items():
-                checks[key] = _check(_ENV, *key, obs)
+                checks[key] = _check(env, *key, obs)
                 done += len(obs)
                 if progress:
                     progress(done, total)
         finally:
-            _close_worker()
+            env.close()
     else:
         ctx = mp.get_context("spawn")  # no fork: the caller may hold zenoh sessions, threads
         n = min(workers, len(episodes))
@@ -123,7 +125,7 @@ def verify_logs(
 
 
 _ENV = None
-"""This process's simulator for :func:`_check` (one per worker process)."""
+"""A worker process's simulator for :func:`_check` (the caller's own process keeps none)."""
 
 
 def _init_worker(task: str, reward: str) -> None:
@@ -131,13 +133,6 @@ def _init_worker(task: str, reward: str) -> None:
     from robot_io.tasks import make_env
 
     _ENV = make_env(task, reward=reward)
-
-
-def _close_worker() -> None:
-    global _ENV
-    if _ENV is not None:
-        _ENV.close()
-        _ENV = None
 
 
 def _check_in_worker(robot: int, episode: int, obs: list[Observation]) -> EpisodeCheck:
