@@ -237,7 +237,7 @@ class Learner:
 
     def add(self, batch: TransitionBatch, tr, start: int) -> None:
         """The batch's new rows (``tr[start:]``, its :class:`Transitions`) to the core."""
-        self.core.add(tr[start:])
+        self.core.add(tr[start:], source=batch.actor)
 
     def _note_lag(self, actor: int, versions: list[int]) -> None:
         """Count the policy lag of an actor's new transitions (:attr:`lag`), also as
