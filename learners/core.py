@@ -271,6 +271,12 @@ class LearnerCore(JobCore):
         self.transitions += len(tr)
         self.counters["transitions"] = self.transitions
 
+    def cut(self, source: int) -> None:
+        """``source``'s stream broke (transitions lost before its next rows): the rows held
+        for its n-step returns are folded over what is there, not across the gap."""
+        if (rows := self.nstep.close(source)) is not None:
+            self._route(*rows)
+
     # -- updates ------------------------------------------------------------------------
     def pretrain(self, beat=None, log=None) -> None:
         """SAC: ``pretrain_steps`` offline updates on the demos (the actor behaviour-cloned,

@@ -12,8 +12,9 @@ Streams are kept per source (an actor of the job): rows of one episode arrive in
 possibly over several batches, and the last ``n - 1`` rows of an open episode wait for the
 rows that complete their windows. An episode closes at a terminal row (``done``) or when
 its source starts another episode (a horizon cut: its rows are folded over what is left and
-bootstrap from the last next observation). :meth:`NStepReturns.flush` closes every open
-episode (the demos once loaded; a job's end).
+bootstrap from the last next observation); :meth:`NStepReturns.close` closes one where its
+stream broke (lost transitions), so that no window spans a gap, and
+:meth:`NStepReturns.flush` every open episode.
 """
 
 from __future__ import annotations
@@ -81,6 +82,12 @@ class NStepReturns:
             if not closed:
                 self.pending[source] = rows[max(len(rows) - self.n + 1, 0) :]
         return _join(out, tr[:0])
+
+    def close(self, source: int) -> tuple[Transitions, np.ndarray] | None:
+        """Close ``source``'s open episode as if cut there (its stream broke: transitions
+        were lost): its held rows, folded over what is there (None if none was held)."""
+        held = self.pending.pop(source, None)
+        return None if held is None else fold(held, self.n, self.gamma, closed=True)
 
     def flush(self) -> tuple[Transitions, np.ndarray] | None:
         """Close every open episode: its remaining rows, folded over what is left (None if

@@ -122,3 +122,14 @@ def test_a_buffer_saved_before_the_step_column_loads():
     again = ReplayBuffer(8, 1, 1)
     again.load_state_dict(old)
     torch.testing.assert_close(again.storage[:3], buf.storage[:3])
+
+
+def test_a_broken_stream_is_not_folded_across_the_gap():
+    ns = NStepReturns(3, 1.0)
+    ns.add(episode([1, 1], False), source=2)  # two rows held, waiting for a third
+    rows, steps = ns.close(2)  # transitions lost here
+    np.testing.assert_allclose(rows.reward, [2, 1])
+    np.testing.assert_array_equal(rows.next_obs[:, 0], [2, 2])
+    assert ns.pending == {} and ns.close(2) is None
+    rows, _ = ns.add(episode([5, 5, 5], False, obs0=10), source=2)  # after the gap
+    np.testing.assert_array_equal(rows.obs[:, 0], [10])  # a window of its own rows only
