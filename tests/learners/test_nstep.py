@@ -129,6 +129,7 @@ def test_a_broken_stream_is_not_folded_across_the_gap():
     ns.add(episode([1, 1], False), source=2)  # two rows held, waiting for a third
     rows, steps = ns.close(2)  # transitions lost here
     np.testing.assert_allclose(rows.reward, [2, 1])
+    np.testing.assert_array_equal(steps, [2, 1])
     np.testing.assert_array_equal(rows.next_obs[:, 0], [2, 2])
     assert ns.pending == {} and ns.close(2) is None
     rows, _ = ns.add(episode([5, 5, 5], False, obs0=10), source=2)  # after the gap
