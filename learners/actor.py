@@ -119,6 +119,8 @@ class Actor:
         self.noise_rng = np.random.default_rng([job.seed, index, 1])
         self.random_steps = getattr(job.learner, "random_steps", 0)
         self.train_steps = 0
+        self.robot_answered = False
+        """Whether the robot has answered a reset yet (the first waits ``robot_wait_s``)."""
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
         self._batch: TransitionBatch | None = None
         self._seq = Counter()
@@ -230,7 +232,11 @@ class Actor:
             if swap is not None:
                 swap()
 
-        o = self.robot.reset(episode, seed, cfg.step_timeout_s, idle=idle)
+        wait = (
+            cfg.step_timeout_s if self.robot_answered else max(cfg.robot_wait_s, cfg.step_timeout_s)
+        )
+        o = self.robot.reset(episode, seed, wait, idle=idle)
+        self.robot_answered = True
         ret, steps = 0.0, 0
         interventions, takeovers0 = 0, self.counters["teleop.takeovers"]
         label: str | None = None

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 
 from learners.learner import per_actor
@@ -30,9 +31,11 @@ def join(runner: JobRunner, i: int, logs) -> list[subprocess.Popen]:
              "--credentials", str(creds / f"robot-{i}.json")]  # fmt: skip
     actor = [*base, "actor", *common, "--spec", str(runner.dir / "job.json"), "--index", str(i),
              "--credentials", str(creds / f"actor-{i}.json")]  # fmt: skip
-    return [
-        subprocess.Popen(a, stdout=logs, stderr=subprocess.STDOUT, env=env) for a in (robot, actor)
-    ]
+    # the actor first and its robot past the actor's step timeout later: the first reset
+    # waits for a robot that is still starting (robot_wait_s), as on a machine that starts both
+    started = subprocess.Popen(actor, stdout=logs, stderr=subprocess.STDOUT, env=env)
+    time.sleep(runner.spec.actor.step_timeout_s + 1)
+    return [subprocess.Popen(robot, stdout=logs, stderr=subprocess.STDOUT, env=env), started]
 
 
 def sent(runner: JobRunner, name: str) -> int:
