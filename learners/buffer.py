@@ -25,13 +25,6 @@ class Batch(NamedTuple):
     done: Tensor
     is_intervention: Tensor
     num_offline: int  # rows [0, num_offline) came from the offline (demo) buffer
-    steps: Tensor | None = None
-    """Env steps each row spans (an n-step return's n, :mod:`learners.nstep`); None: one."""
-
-    def discount(self, gamma: float, n_step: int = 1) -> Tensor | float:
-        """The discount of each row's bootstrap, ``gamma ** steps`` (``gamma`` itself where
-        the learner folds no returns, ``n_step`` 1)."""
-        return gamma if n_step == 1 or self.steps is None else gamma**self.steps
 
 
 class _Layout:
@@ -43,8 +36,7 @@ class _Layout:
         self.next_obs = slice(o + a + 1, 2 * o + a + 1)
         self.done = 2 * o + a + 1
         self.is_intervention = 2 * o + a + 2
-        self.steps = 2 * o + a + 3
-        self.width = 2 * o + a + 4
+        self.width = 2 * o + a + 3
 
     def batch(self, rows: Tensor, num_offline: int) -> Batch:
         return Batch(
@@ -55,7 +47,6 @@ class _Layout:
             rows[:, self.done],
             rows[:, self.is_intervention],
             num_offline,
-            rows[:, self.steps],
         )
 
 
@@ -85,9 +76,9 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.capacity if self.full else self.pos
 
-    def add_batch(self, tr: Transitions, steps: np.ndarray | None = None) -> None:
+    def add_batch(self, tr: Transitions) -> None:
         """Append transitions (a :class:`Transitions`; the oldest rows are overwritten once
-        the buffer is full), each spanning ``steps`` env steps (n-step rows; None: one)."""
+        the buffer is full)."""
         n, L = len(tr), self.layout
         rows = np.empty((n, L.width), dtype=np.float32)
         rows[:, L.obs] = tr.obs
@@ -96,7 +87,6 @@ class ReplayBuffer:
         rows[:, L.next_obs] = tr.next_obs
         rows[:, L.done] = tr.done
         rows[:, L.is_intervention] = tr.is_intervention
-        rows[:, L.steps] = 1.0 if steps is None else steps
         t = torch.from_numpy(rows)
         if n > self.capacity:
             t, n = t[-self.capacity :], self.capacity
@@ -127,13 +117,8 @@ class ReplayBuffer:
         return {"storage": self.storage[: len(self)].clone(), "pos": self.pos, "full": self.full}
 
     def load_state_dict(self, state: dict) -> None:
-        stored = state["storage"]
-        n = len(stored)
-        if stored.shape[1] == self.layout.width - 1:  # saved before rows had a step count
-            self.storage[:n, : self.layout.steps] = stored
-            self.storage[:n, self.layout.steps] = 1.0
-        else:
-            self.storage[:n] = stored
+        n = len(state["storage"])
+        self.storage[:n] = state["storage"]
         self.pos, self.full = state["pos"], state["full"]
 
 

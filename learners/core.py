@@ -24,7 +24,6 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from learners.bc import BC
@@ -39,7 +38,6 @@ from learners.checkpoint import (
 from learners.config import JobConfig
 from learners.evaluation import steps_to_threshold
 from learners.networks import obs_stats, set_obs_norm
-from learners.nstep import NStepReturns
 from learners.sac import SAC
 from robot_io.tasks import TaskSpec, get_task, import_robosuite
 from robot_io.transitions import Transitions
@@ -232,13 +230,10 @@ class LearnerCore(JobCore):
         )
         ratio = self.lc.offline_ratio if self.is_sac else 1.0
         self.sampler = MixedSampler(self.online, self.offline, self.lc.batch_size, ratio)
-        n, gamma = (self.lc.n_step, self.lc.gamma) if self.is_sac else (1, 1.0)
-        self.nstep = NStepReturns(n, gamma)
-        """Folds each actor's stream into n-step rows before the buffers (``n_step``)."""
         if demos is not None:
-            self.offline.add_batch(*self.nstep.add_closed(demos))
+            self.offline.add_batch(demos)
         if warm is not None:
-            self._route(*self.nstep.add_closed(warm))
+            self._route(warm)
             self.counters["warm_start"] = n_warm
             self.counters["warm_start_interventions"] = int((warm.is_intervention > 0).sum())
         self.transitions = 0
@@ -254,28 +249,21 @@ class LearnerCore(JobCore):
         return self.transitions if self.is_sac else self.updates
 
     # -- data ---------------------------------------------------------------------------
-    def _route(self, tr: Transitions, steps: np.ndarray | None = None) -> None:
-        self.online.add_batch(tr, steps)
+    def _route(self, tr: Transitions) -> None:
+        self.online.add_batch(tr)
         human = tr.is_intervention > 0
         if human.any():
-            self.offline.add_batch(tr[human], None if steps is None else steps[human])
+            self.offline.add_batch(tr[human])
             self.counters["interventions"] += int(human.sum())
             self.counters["offline_size"] = len(self.offline)
 
-    def add(self, tr: Transitions, source: int = 0) -> None:
-        """New online transitions of one actor (``source``), in its order: every one goes to
-        the online buffer; a human's (``is_intervention``) also to the offline buffer, so
-        corrections are replayed at the rate of the demos, as in HIL-SERL and LeRobot. With
-        ``n_step`` returns a row waits for the n - 1 steps after it (or its episode's end)."""
-        self._route(*self.nstep.add(tr, source))
+    def add(self, tr: Transitions) -> None:
+        """New online transitions: every one goes to the online buffer; a human's
+        (``is_intervention``) also to the offline buffer, so corrections are replayed at the
+        rate of the demos, as in HIL-SERL and LeRobot."""
+        self._route(tr)
         self.transitions += len(tr)
         self.counters["transitions"] = self.transitions
-
-    def cut(self, source: int) -> None:
-        """``source``'s stream broke (transitions lost before its next rows): the rows held
-        for its n-step returns are folded over what is there, not across the gap."""
-        if (rows := self.nstep.close(source)) is not None:
-            self._route(*rows)
 
     # -- updates ------------------------------------------------------------------------
     def pretrain(self, beat=None, log=None) -> None:

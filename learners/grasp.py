@@ -30,8 +30,7 @@ def grasp_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:
         if sac.cfg.grasp_penalty:  # SAC refuses a penalty without gripper_changes
             changed = sac.gripper_changes(batch.obs, idx[:, 0])
             reward = reward + sac.cfg.grasp_penalty * changed.to(reward.dtype)
-        discount = batch.discount(sac.cfg.gamma, sac.cfg.n_step)
-        target = reward + discount * (1.0 - batch.done) * q_next
+        target = reward + sac.cfg.gamma * (1.0 - batch.done) * q_next
     q = sac.grasp(batch.obs)
     taken = q.gather(-1, idx).squeeze(-1)
     td = (taken - target).square().mean()

@@ -98,8 +98,6 @@ class Learner:
         link = self.core.extra_state  # what the last checkpoint kept of the link's state
         self.version: int = link.get("version", 0)
         self.next_index: dict[int, int] = {int(k): v for k, v in link.get("next_index", {}).items()}
-        self.added: dict[int, int] = {}
-        """Per actor, the index after the last row added to the core (a gap cuts its stream)."""
         self.published_at = (-1, -1)
         self._seq = 0
         self.logs = self.out / "logs"
@@ -238,13 +236,8 @@ class Learner:
             self.counters[f"actor.{i}.transitions"] += batch.n - start
 
     def add(self, batch: TransitionBatch, tr, start: int) -> None:
-        """The batch's new rows (``tr[start:]``, its :class:`Transitions`) to the core, as
-        the stream of its actor; rows lost before them cut that stream (n-step returns)."""
-        i, first = batch.actor, batch.first + start
-        if first > self.added.get(i, first):
-            self.core.cut(i)
-        self.added[i] = batch.first + batch.n
-        self.core.add(tr[start:], source=i)
+        """The batch's new rows (``tr[start:]``, its :class:`Transitions`) to the core."""
+        self.core.add(tr[start:])
 
     def _note_lag(self, actor: int, versions: list[int]) -> None:
         """Count the policy lag of an actor's new transitions (:attr:`lag`), also as

@@ -53,11 +53,6 @@ class SACConfig(Config):
     """LayerNorm in the actor. Off in SAC, SB3 and RLPD."""
     gamma: float = Field(0.97, gt=0, le=1)
     """Discount. 0.97 in HIL-SERL (short, success-terminated episodes); 0.99 in SAC/SB3."""
-    n_step: int = Field(1, ge=1, le=100)
-    """Fold rewards over n env steps before the replay buffer (:mod:`learners.nstep`), the
-    target bootstrapping with ``gamma^n``: a sparse success reaches the start of a long task
-    n times sooner in TD steps. 1 in SAC, SB3, RLPD and HIL-SERL; 3 in Rainbow, D4PG and
-    DrQ-v2."""
     tau: float = Field(0.005, gt=0, le=1)
     """Polyak rate of the target critics. SAC paper, SB3, CleanRL, RLPD."""
     actor_lr: float = Field(1e-4, ge=0, le=1)
@@ -157,8 +152,7 @@ class SACConfig(Config):
 
 
 def td_target(sac: SAC, batch: Batch) -> Tensor:
-    """r + gamma^m * (1 - done) * min_subset Q_target(s', a'), a' ~ pi(s'), m the env steps
-    the row spans (1 but for ``n_step`` returns)."""
+    """r + gamma * (1 - done) * min_subset Q_target(s', a'), a' ~ pi(s')."""
     with torch.no_grad():
         next_a, next_logp, _ = sac.actor.sample(batch.next_obs)
         cfg = sac.cfg
@@ -168,7 +162,7 @@ def td_target(sac: SAC, batch: Batch) -> Tensor:
         q_next = q_all.min(dim=0).values
         if cfg.backup_entropy:
             q_next = q_next - sac.temperature * next_logp
-        return batch.reward + batch.discount(cfg.gamma, cfg.n_step) * (1.0 - batch.done) * q_next
+        return batch.reward + cfg.gamma * (1.0 - batch.done) * q_next
 
 
 def critic_loss(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor]:

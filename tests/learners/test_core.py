@@ -9,9 +9,9 @@ from learners.core import LearnerCore
 from robot_io.transitions import Transitions
 
 
-def _cfg(demos, learner=(), **kw):
+def _cfg(demos, **kw):
     learner = {"hidden": (32, 32), "batch_size": 32, "pretrain_steps": 20, "learning_starts": 8,
-               "actor_warmup_steps": 16, **dict(learner)}  # fmt: skip
+               "actor_warmup_steps": 16}  # fmt: skip
     return JobConfig(task="lift", datasets=[str(demos)], steps=500, learner=learner, **kw)
 
 
@@ -69,19 +69,3 @@ def test_a_resumed_core_holds_what_the_checkpoint_held(tmp_path, lift_demos):
     for a, b in zip(core.actor.parameters(), again.actor.parameters(), strict=True):
         assert torch.equal(a, b)
     torch.testing.assert_close(again.online.storage[:30], core.online.storage[:30])
-
-
-def test_n_step_returns_fold_the_demos_and_each_actors_stream(tmp_path, lift_demos):
-    plain = LearnerCore(_cfg(lift_demos), tmp_path / "plain")
-    core = LearnerCore(_cfg(lift_demos, learner={"n_step": 3}), tmp_path / "n3")
-    steps = core.offline.storage[: len(core.offline), core.offline.layout.steps]
-    assert len(core.offline) == len(plain.offline)  # every demo row, folded
-    assert set(steps.tolist()) == {1.0, 2.0, 3.0}
-    assert (plain.offline.storage[: len(plain.offline), plain.offline.layout.steps] == 1).all()
-    for actor in (0, 1):  # two actors, the same episode numbers: two streams
-        core.add(_tr(5, human_every=2, seed=actor), source=actor)
-    assert core.transitions == 10 and len(core.online) == 6  # 2 rows of each wait
-    assert core.counters["interventions"] == 4  # rows 0 and 2 of each actor
-    rows = core.online.storage[:6]
-    first = _tr(5, seed=0)
-    np.testing.assert_array_equal(rows[0, core.online.layout.next_obs].numpy(), first.next_obs[2])

@@ -18,12 +18,12 @@ from robot_io.messages import Metrics, PolicyWeights, TransitionBatch, encode, f
 from tests.waiting import wait_for
 
 
-def cfg(demos, **learner):
+def cfg(demos):
     return JobConfig(
         task="lift", datasets=[str(demos)], steps=2_000, publish_every=10,
         checkpoint_every=1_000_000,
         learner={"hidden": (32, 32), "batch_size": 32, "pretrain_steps": 30,
-                 "learning_starts": 16, "actor_warmup_steps": 40, **learner},
+                 "learning_starts": 16, "actor_warmup_steps": 40},
     )  # fmt: skip
 
 
@@ -62,20 +62,6 @@ def test_intake_counts_gaps_and_duplicates_and_trains_at_the_utd_ratio(link, lif
     # one update per transition after learning_starts, and no more
     learner.pretrain()
     assert learner.core.due() == 37 - 16 + 1
-    learner.close()
-
-
-def test_n_step_windows_do_not_span_lost_transitions(link, lift_demos, tmp_path):
-    learner = Learner(link(), Keys("ln"), cfg(lift_demos, n_step=3), tmp_path)
-    rng = np.random.default_rng(0)
-    for first, n in ((0, 20), (20, 10), (35, 5), (38, 4)):  # 30..34 lost, 38, 39 repeated
-        learner.ingest(batch(first, n, rng))
-    online = learner.core.online
-    steps = online.storage[: len(online), online.layout.steps]
-    # 0..29 fold whole but for 28 and 29, which the gap closes over 2 and 1 steps; after it,
-    # 35..39 and 40, 41 hold back their last 2 rows: 30 + 5 rows
-    assert learner.transitions == 37 and len(online) == 35
-    assert sorted(steps.tolist()) == [1.0, 2.0] + [3.0] * 33
     learner.close()
 
 

@@ -32,7 +32,6 @@ def log_rows(tr, width: int) -> np.ndarray:
     rows[:, :o], rows[:, o : o + a] = tr.obs, tr.action
     rows[:, o + a], rows[:, o + a + 1 : 2 * o + a + 1] = tr.reward, tr.next_obs
     rows[:, 2 * o + a + 1], rows[:, 2 * o + a + 2] = tr.terminated, tr.is_intervention
-    rows[:, 2 * o + a + 3] = 1.0  # one env step a row (no n-step returns)
     return rows[np.lexsort(rows.T[::-1])]
 
 
@@ -72,5 +71,5 @@ def test_a_killed_learner_loses_no_recorded_transition(lift_demos, tmp_path):
     offline = core["offline"]["storage"]
     demos = len(offline) - human
     flagged = offline[demos:]
-    assert bool(flagged[:, -2].all()) and core["counters"]["interventions"] == human  # the flag
+    assert bool(flagged[:, -1].all()) and core["counters"]["interventions"] == human
     assert hb["lost"] == 0
