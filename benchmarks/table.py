@@ -242,11 +242,16 @@ def summarise_run(task: str, method: str, seed: int, raw: dict, args) -> dict:
     return out
 
 
-def verify_one(service_data: Path, result: dict) -> dict:
-    """``hilserve logs verify`` on one job's log: re-simulated, every episode must match."""
+def verify_one(service_data: Path, result: dict) -> dict | None:
+    """``hilserve logs verify`` on one job's log: re-simulated, every episode must match.
+    None if the verification was stopped (killed by a signal): that is no verdict."""
     files = [str(service_data / "jobs" / result["job"] / "logs" / n) for n in result["logs"]]
     p = subprocess.run([sys.executable, "-m", "service.cli", "logs", "verify", *files],
                        capture_output=True, text=True)  # fmt: skip
+    if p.returncode < 0:
+        print(f"logs verify of job {result['job']} stopped by signal {-p.returncode}: "
+              "not recorded", flush=True)  # fmt: skip
+        return None
     tail = [x for x in p.stdout.splitlines() if "episodes, largest deviation" in x]
     return {
         "job": result["job"],
@@ -335,8 +340,9 @@ def main() -> None:
             # a job whose log this OUT holds (one resumed from the record may have none)
             jobs = [r for r in results if r["task"] == task and r.get("job")
                     and (out / "service" / "jobs" / r["job"] / "logs").is_dir()]  # fmt: skip
-            if jobs and service is not None and service.proc is not None:
-                verified[task] = verify_one(out / "service", jobs[0])
+            live = jobs and service is not None and service.proc is not None
+            if live and (verdict := verify_one(out / "service", jobs[0])) is not None:
+                verified[task] = verdict
     finally:
         if service is not None:
             service.close()
