@@ -85,7 +85,7 @@ class Actor:
         self.counters: Counter = Counter()
         self.robot = RobotClient(
             session, keys, index if robot is None else robot, self.counters, realtime,
-            obs_dim=self.spec.obs_dim,
+            obs_dim=self.spec.obs_dim, first_timeout=self.cfg.robot_wait_s,
         )  # fmt: skip
         self.safety = SafetyLayer(self.spec, self.cfg.safety, self.counters)
         self.teleop = TeleopArbiter(
@@ -119,8 +119,6 @@ class Actor:
         self.noise_rng = np.random.default_rng([job.seed, index, 1])
         self.random_steps = getattr(job.learner, "random_steps", 0)
         self.train_steps = 0
-        self.robot_answered = False
-        """Whether the robot has answered a reset yet (the first waits ``robot_wait_s``)."""
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
         self._batch: TransitionBatch | None = None
         self._seq = Counter()
@@ -232,11 +230,7 @@ class Actor:
             if swap is not None:
                 swap()
 
-        wait = (
-            cfg.step_timeout_s if self.robot_answered else max(cfg.robot_wait_s, cfg.step_timeout_s)
-        )
-        o = self.robot.reset(episode, seed, wait, idle=idle)
-        self.robot_answered = True
+        o = self.robot.reset(episode, seed, cfg.step_timeout_s, idle=idle)
         ret, steps = 0.0, 0
         interventions, takeovers0 = 0, self.counters["teleop.takeovers"]
         label: str | None = None

@@ -79,9 +79,9 @@ class ActorConfig(Config):
     step_timeout_s: float = Field(10.0, gt=0, le=3600)
     """How long to wait for the robot's observation of a step, or its reply to a reset."""
     robot_wait_s: float = Field(120.0, gt=0, le=86_400)
-    """How long an actor's first reset waits for its robot to answer: a robot started
-    beside it (a robot joining from another machine starts both at once) imports its
-    simulator and builds its model first, 5-20 s here under load. Later resets wait
+    """How long an actor's resets wait for its robot until it has answered one: a robot
+    started beside it (a robot joining from another machine starts both at once) imports
+    its simulator and builds its model first, 5-20 s here under load. Later resets wait
     ``step_timeout_s``."""
     final_sync_timeout_s: float = Field(300.0, ge=0, le=86_400)
     """How long the final evaluation waits for weights that cover every transition sent."""

@@ -51,11 +51,17 @@ class RobotClient:
         counters: Counter,
         realtime: bool = False,
         obs_dim: int | None = None,
+        first_timeout: float = 0.0,
     ):
         """``obs_dim``: observations of another length are dropped and counted (a robot of
-        another task, or a forged message, must not reach the policy)."""
+        another task, or a forged message, must not reach the policy). ``first_timeout``:
+        the least a reset waits until the robot has answered one (a robot process started
+        beside its actor is still importing its simulator and building its model)."""
         self.session, self.keys, self.index = session, keys, index
         self.counters = counters
+        self.first_timeout = first_timeout
+        self.answered = False
+        """Whether the robot has answered a reset yet."""
         self.obs_dim = obs_dim
         # lockstep: each step waits on its observation, so the wait blocks on a channel (one
         # wake-up per observation); realtime polls its teleop refresh every REFRESH_S
@@ -72,6 +78,8 @@ class RobotClient:
         is called whenever :meth:`wake` is called while no reply has come."""
         self._seq += 1
         req = ResetRequest(seq=self._seq, robot=self.index, episode=episode, seed=seed)
+        if not self.answered:
+            timeout = max(timeout, self.first_timeout)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             asked = time.monotonic()
@@ -83,6 +91,7 @@ class RobotClient:
                     continue
                 if obs.episode == episode and obs.step == 0 and self._fits(obs):
                     self.obs_in.drain()  # the published copy of this reply, and older ones
+                    self.answered = True
                     return obs
             self.counters["reset_retries"] += 1
             if time.monotonic() - asked < RETRY_S:
