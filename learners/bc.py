@@ -52,6 +52,15 @@ def bc_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return ((pred - bc_target(target)) ** 2).sum(-1).mean()
 
 
+def bc_std_nll(mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Gaussian negative log-likelihood (without its constant) of the pre-squash demo actions
+    ``atanh(bc_target(target))`` about the detached means ``mean``: the maximum-likelihood
+    fit of the policy's state-dependent std to the demos' spread, which leaves the mean's
+    regression alone. Summed over dimensions, batch mean."""
+    z = (torch.atanh(bc_target(target)) - mean.detach()) * torch.exp(-log_std)
+    return (log_std + 0.5 * z**2).sum(-1).mean()
+
+
 def bc_loss(actor: TanhGaussianActor, batch: Batch) -> torch.Tensor:
     """Mean squared error between tanh(mu(s)) and the demonstrated action."""
     return bc_mse(actor(batch.obs), batch.action)

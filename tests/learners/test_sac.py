@@ -325,3 +325,42 @@ def test_the_grasp_penalty_costs_the_commands_that_change_the_grippers_state():
         torch.testing.assert_close(
             td_target(pen, pen._arm(batch)), td_target(plain, plain._arm(batch))
         )
+
+
+def _noisy_demo_sampler(std, seed=0, n=2000):
+    """Demos whose pre-squash actions are a linear map of the state plus N(0, std) noise."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(scale=0.3, size=(OBS, ACT))
+    bufs, obs = [], None
+    for k in range(2):
+        o = rng.normal(size=(n, OBS)).astype(np.float32)
+        u = o @ w + rng.normal(size=(n, ACT)) * std
+        f32 = np.float32
+        buf = ReplayBuffer(n, OBS, ACT, seed=seed + k)
+        buf.add_batch(
+            Transitions(
+                obs=o, action=np.tanh(u).astype(f32), reward=np.zeros(n, f32), next_obs=o,
+                done=np.zeros(n, f32), is_intervention=np.zeros(n, f32),
+                episode_index=np.zeros(n, np.int64),
+            )
+        )  # fmt: skip
+        bufs.append(buf)
+        obs = o
+    return MixedSampler(bufs[0], bufs[1], batch_size=256), torch.as_tensor(obs[:500])
+
+
+@pytest.mark.parametrize("fit", [True, False])
+def test_pretraining_fits_the_actors_std_to_the_demos_spread_only_when_asked(fit):
+    std = np.array([0.1, 0.2, 0.4, 0.1, 0.2, 0.4, 0.2])
+    torch.manual_seed(0)
+    sac = SAC(OBS, ACT, SACConfig(bc_std=fit))
+    sampler, demos = _noisy_demo_sampler(std)
+    for _ in range(800):
+        sac.update([sampler.sample()], bc_only=True)
+    with torch.no_grad():
+        _, log_std = sac.actor.dist_params(demos)
+    fitted = log_std.exp().mean(0).numpy()
+    if fit:  # the demonstrator's spread, per dimension (the mean's own error adds)
+        np.testing.assert_allclose(fitted, std, rtol=0.35)
+    else:  # nothing trains the std: it stays off the demos' spread
+        assert np.abs(np.log(fitted / std)).max() > 0.7
