@@ -274,12 +274,13 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
         gmean[:k] += err.mul_(2.0 / k).mul_(1 - det.square())
     else:
         bc = torch.zeros(())
-    gls = gu * std * eps - glogp
-    if use_bc and cfg.bc_std:  # the std's likelihood on the offline rows (mean held fixed)
-        z = (torch.atanh(bc_target(batch.action[:k])) - mean[:k]) / std[:k]
-        nll = (log_std[:k] + 0.5 * z.square()).sum(-1).mean()
-        loss = loss + nll
-        gls[:k] += (1 - z.square()) / k
-    graw = gls.mul_((1 - t.square()).mul_(LOG_STD_HALF_RANGE))
+    graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(LOG_STD_HALF_RANGE))
     grads = _mlp_backward(actor.net, torch.cat([gmean, graw], dim=-1), saved)
+    if use_bc and cfg.bc_std:  # the std's likelihood on the offline rows: output layer only
+        z = (torch.atanh(bc_target(batch.action[:k])) - mean[:k]) / std[:k]
+        loss = loss + (log_std[:k] + 0.5 * z.square()).sum(-1).mean()
+        g = ((1 - z.square()) / k).mul_((1 - t[:k].square()).mul_(LOG_STD_HALF_RANGE))
+        head = actor.net[-1]
+        grads[head.weight][adim:] += torch.mm(g.t(), saved[-1][0][:k])
+        grads[head.bias][adim:] += g.sum(0)
     return loss, logp, bc, [grads[p] for p in actor.parameters()]

@@ -116,7 +116,8 @@ class SACConfig(Config):
     its gripper is."""
     bc_std: bool = False
     """The BC term (pre-training and online) also fits the actor's std to the offline rows'
-    spread about its mean (the pre-squash likelihood, the mean held fixed). Without it nothing
+    spread about its mean (the pre-squash likelihood; the output layer's std rows alone learn
+    from it, so the mean's fit is unchanged: through the torso it was 4.5x worse). Without it nothing
     trains the std in pre-training (it drifts with the torso: 1.5-2.4 on stack's dx, where
     0.2 on every dimension took the cloned policy from 11 to 0 of 20) and online it rises."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
@@ -191,8 +192,7 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
     if bc_only:
         bc = bc_mse(det[:k], batch.action[:k])
         if sac.cfg.bc_std:
-            mean, log_std = sac.actor.dist_params(batch.obs[:k])
-            return bc + bc_std_nll(mean, log_std, batch.action[:k]), logp, bc
+            return bc + bc_std_nll(sac.actor, batch.obs[:k], batch.action[:k]), logp, bc
         return bc, logp, bc
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
     q = sac.critic(batch.obs, action, params).mean(dim=0)
@@ -202,8 +202,7 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
         lam = sac.cfg.bc_alpha / (q.abs().mean().detach().clamp(min=sac.cfg.bc_q_floor) + 1e-6)
         loss = entropy_term - lam * q.mean() + bc
         if sac.cfg.bc_std:
-            mean, log_std = sac.actor.dist_params(batch.obs[:k])
-            loss = loss + bc_std_nll(mean, log_std, batch.action[:k])
+            loss = loss + bc_std_nll(sac.actor, batch.obs[:k], batch.action[:k])
         return loss, logp, bc
     return entropy_term - q.mean(), logp, torch.zeros(())
 

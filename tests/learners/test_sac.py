@@ -358,8 +358,16 @@ def test_pretraining_fits_the_actors_std_to_the_demos_spread_only_when_asked(fit
     for _ in range(800):
         sac.update([sampler.sample()], bc_only=True)
     with torch.no_grad():
-        _, log_std = sac.actor.dist_params(demos)
+        mean, log_std = sac.actor.dist_params(demos)
     fitted = log_std.exp().mean(0).numpy()
+    if fit:  # the torso and the means learn exactly as without the option
+        torch.manual_seed(0)
+        free = SAC(OBS, ACT, SACConfig(bc_std=False))
+        sampler, _ = _noisy_demo_sampler(std)
+        for _ in range(800):
+            free.update([sampler.sample()], bc_only=True)
+        with torch.no_grad():
+            torch.testing.assert_close(free.actor.dist_params(demos)[0], mean)
     if fit:  # the demonstrator's spread, per dimension (the mean's own error adds)
         np.testing.assert_allclose(fitted, std, rtol=0.35)
     else:  # nothing trains the std: it stays off the demos' spread
