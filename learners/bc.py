@@ -12,7 +12,7 @@ import torch
 from pydantic import ConfigDict, Field
 
 from learners.buffer import Batch
-from learners.networks import TanhGaussianActor, squashed_log_std
+from learners.networks import TanhGaussianActor
 from robot_io.strict import Config
 
 
@@ -50,23 +50,6 @@ def bc_target(action: torch.Tensor) -> torch.Tensor:
 def bc_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Sum-over-dimensions squared error against the clamped target, batch mean."""
     return ((pred - bc_target(target)) ** 2).sum(-1).mean()
-
-
-def bc_std_nll(actor: TanhGaussianActor, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Gaussian negative log-likelihood (without its constant) of the pre-squash demo actions
-    ``atanh(bc_target(target))`` about the actor's means: the maximum-likelihood fit of its
-    state-dependent std to the demos' spread. Only the output layer's std rows learn from it
-    (the torso's features and the means are held fixed), so the mean's regression is the
-    same with it as without. Summed over dimensions, batch mean."""
-    x = actor.obs_norm(obs)
-    for layer in actor.net[:-1]:
-        x = layer(x)
-    with torch.autocast(x.device.type, enabled=False):
-        out = actor.net[-1](x.detach().float())
-    mean, raw = out.chunk(2, dim=-1)
-    log_std = squashed_log_std(torch.tanh(raw))
-    z = (torch.atanh(bc_target(target)) - mean.detach()) * torch.exp(-log_std)
-    return (log_std + 0.5 * z**2).sum(-1).mean()
 
 
 def bc_loss(actor: TanhGaussianActor, batch: Batch) -> torch.Tensor:

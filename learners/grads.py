@@ -254,11 +254,7 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
     q = q.squeeze(-1).mean(dim=0)
     alpha = sac.temperature.detach()
     use_bc = cfg.bc_alpha > 0 and k > 0
-    lam = (
-        cfg.bc_alpha / (q.abs().mean().clamp(min=cfg.bc_q_floor) + 1e-6)
-        if use_bc
-        else torch.ones((), device=q.device)
-    )
+    lam = cfg.bc_alpha / (q.abs().mean() + 1e-6) if use_bc else torch.ones((), device=q.device)
     gq = (-lam / (critic.num_members * n)).expand(critic.num_members, 1, 1)
     _, ga = critic_backward(critic, gq, csaved, slice(x.shape[1] - adim, None))
 
@@ -276,11 +272,4 @@ def actor_grads(sac: SAC, batch: Batch) -> tuple[Tensor, Tensor, Tensor, list[Te
         bc = torch.zeros(())
     graw = (gu * std * eps - glogp).mul_((1 - t.square()).mul_(LOG_STD_HALF_RANGE))
     grads = _mlp_backward(actor.net, torch.cat([gmean, graw], dim=-1), saved)
-    if use_bc and cfg.bc_std:  # the std's likelihood on the offline rows: output layer only
-        z = (torch.atanh(bc_target(batch.action[:k])) - mean[:k]) / std[:k]
-        loss = loss + (log_std[:k] + 0.5 * z.square()).sum(-1).mean()
-        g = ((1 - z.square()) / k).mul_((1 - t[:k].square()).mul_(LOG_STD_HALF_RANGE))
-        head = actor.net[-1]
-        grads[head.weight][adim:] += torch.mm(g.t(), saved[-1][0][:k])
-        grads[head.bias][adim:] += g.sum(0)
     return loss, logp, bc, [grads[p] for p in actor.parameters()]

@@ -18,7 +18,7 @@ from pydantic import ConfigDict, Field
 from torch import Tensor
 
 from learners import grads
-from learners.bc import bc_mse, bc_std_nll
+from learners.bc import bc_mse
 from learners.buffer import Batch
 from learners.grasp import grasp_loss, gripper_changes
 from learners.networks import (
@@ -85,9 +85,6 @@ class SACConfig(Config):
     2.5 let the Q term walk the behaviour-cloned actor off the demos (eval success 0.84 -> 0.38
     at 5k env steps, 2 seeds), 0.5 kept it at 0.6-0.9 over 5k steps. 0 disables the BC term
     (plain SAC with RLPD mixing: 0.10 final on lift)."""
-    bc_q_floor: float = Field(0.0, ge=0, le=1e6)
-    """The least mean|Q| that ``bc_alpha`` is divided by. 0: TD3+BC's ``alpha / mean|Q|``,
-    which with 0/1 rewards weighs the Q term 5-25x the BC term early on (stack: mean|Q| 0.02-0.1)."""
     pretrain_steps: int = Field(2_000, ge=0, le=1_000_000)
     """Offline updates on the demos before any env step: the critics learn TD on the demos
     while the actor is behaviour-cloned (the BC-initialised actor of IBRL, Hu et al. 2023).
@@ -99,8 +96,9 @@ class SACConfig(Config):
     gripper output otherwise sits near 0 after RL and flips sign from step to step (measured
     on stack: 11-20 flips an episode against BC's 3.4), and a robosuite gripper follows the
     sign. Needs a task whose last action is named ``gripper``. Off by default: on stack's
-    probes (journal 2026-12-20) it flipped as often (9.1 an episode; with ``grasp_penalty``
-    -0.02 6.9) and ended below the defaults (0.10 and 0.00 of 20 at 12k against 0.20)."""
+    probes (journal 2026-12-20) the greedy command flipped as often (9.1 an episode at 10k
+    env steps), with ``grasp_penalty`` -0.02 6.9 times, and both probes ended below the
+    defaults' (0.10 and 0.00 of 20 at 12k env steps against 0.20)."""
     gripper_margin: float = Field(0.05, ge=0, le=10)
     """DQfD's large-margin loss on the offline rows (Hester et al. 2018), ``max_g [Q(s, g) +
     margin * (g != g_demo)] - Q(s, g_demo)``: the demonstrated (or the human's) command
@@ -114,12 +112,6 @@ class SACConfig(Config):
     hil-serl and gym-hil's ``GripperPenaltyWrapper`` default to -0.05, LeRobot's gym-hil
     guide uses -0.02. 0 disables; needs ``gripper_critic`` and a task whose spec says where
     its gripper is."""
-    bc_std: bool = False
-    """The BC term (pre-training and online) also fits the actor's std to the offline rows'
-    spread about its mean (the pre-squash likelihood; the output layer's std rows alone learn
-    from it, so the mean's fit is unchanged: through the torso it was 4.5x worse). Without it nothing
-    trains the std in pre-training (it drifts with the torso: 1.5-2.4 on stack's dx, where
-    0.2 on every dimension took the cloned policy from 11 to 0 of 20) and online it rises."""
     pretrain_lr: float = Field(3e-4, ge=0, le=1)
     """Learning rate of the actor's behaviour-cloning pre-training (BCConfig.lr), with an
     optimizer of its own so the RL phase starts with fresh Adam moments."""
@@ -191,19 +183,14 @@ def actor_loss(sac: SAC, batch: Batch, bc_only: bool = False) -> tuple[Tensor, T
     k = batch.num_offline
     if bc_only:
         bc = bc_mse(det[:k], batch.action[:k])
-        if sac.cfg.bc_std:
-            return bc + bc_std_nll(sac.actor, batch.obs[:k], batch.action[:k]), logp, bc
         return bc, logp, bc
     params = tuple([p.detach() for p in group] for group in sac.critic.param_groups())
     q = sac.critic(batch.obs, action, params).mean(dim=0)
     entropy_term = (sac.temperature.detach() * logp).mean()
     if sac.cfg.bc_alpha > 0 and k > 0:
         bc = bc_mse(det[:k], batch.action[:k])
-        lam = sac.cfg.bc_alpha / (q.abs().mean().detach().clamp(min=sac.cfg.bc_q_floor) + 1e-6)
-        loss = entropy_term - lam * q.mean() + bc
-        if sac.cfg.bc_std:
-            loss = loss + bc_std_nll(sac.actor, batch.obs[:k], batch.action[:k])
-        return loss, logp, bc
+        lam = sac.cfg.bc_alpha / (q.abs().mean().detach() + 1e-6)
+        return entropy_term - lam * q.mean() + bc, logp, bc
     return entropy_term - q.mean(), logp, torch.zeros(())
 
 

@@ -17,9 +17,6 @@ CONFIGS = {
     "default (LayerNorm critics, BC term)": SACConfig(),
     "SB3 nets (no LayerNorm, no BC)": SACConfig(layer_norm=False, bc_alpha=0.0),
     "actor LayerNorm": SACConfig(actor_layer_norm=True),
-    "BC term's Q floor (above these mean|Q|), the std's likelihood": SACConfig(
-        bc_q_floor=50.0, bc_std=True
-    ),
     "5 critics, subset 2, entropy backup": SACConfig(
         num_critics=5, critic_subset=2, backup_entropy=True
     ),
