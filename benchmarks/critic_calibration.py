@@ -20,6 +20,11 @@ from the pre-trained (behaviour-cloned) actor's ("drift").
     .venv/bin/python -m benchmarks.critic_calibration --task lift --demos DEMOS \\
         --steps 15000 --every 2500 --episodes 10 --seed 0 --out runs/calib_lift
 
+``--explore-std S`` collects the training data with the greedy action's pre-squash mean
+plus Gaussian noise of std ``S`` in place of the policy's own sample (the learner is
+unchanged): does data near the greedy policy's actions, with the successes the cloned mean
+gets, keep the policy?
+
 Writes ``OUT/calibration.jsonl`` (one row per checkpoint), ``OUT/calibration.png`` and
 prints a table.
 """
@@ -134,6 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=10, help="greedy episodes per checkpoint")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--learner", default="{}", help="JSON overrides of the SAC config")
+    p.add_argument("--explore-std", type=float, default=None,
+                   help="collect with tanh(mean + N(0, S)) instead of the policy's own std")  # fmt: skip
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -173,10 +180,11 @@ def main(argv: list[str] | None = None) -> None:
               f"{row['greedy']['drift']:.4f}/{row['demos']['drift']:.4f}", flush=True)  # fmt: skip
 
     checkpoint(0)
+    rng = np.random.default_rng(args.seed)
     episode, base = 0, train_seed_base(args.seed)
     obs, ep = env.reset(seed=base), []
     for step in range(1, args.steps + 1):
-        a = core.actor.act(obs, deterministic=False)
+        a = explore(core, obs, args.explore_std, rng)
         r = env.step(a)
         tr = Transitions.one(obs, a, r.reward, r.obs, r.terminated, False, episode)
         core.add(tr)
@@ -194,6 +202,16 @@ def main(argv: list[str] | None = None) -> None:
     env.close()
     eval_env.close()
     plot(rows, args.out / "calibration.png", f"critic calibration, SAC + demos on {args.task}")
+
+
+@torch.no_grad()
+def explore(core: LearnerCore, obs: np.ndarray, std: float | None, rng) -> np.ndarray:
+    """The training action: the policy's sample, or with ``std`` the pre-squash mean plus
+    Gaussian noise of that std (the data then lie near the greedy policy's actions)."""
+    if std is None:
+        return core.actor.act(obs, deterministic=False)
+    mean, _ = core.algo.actor.dist_params(torch.as_tensor(obs, dtype=torch.float32)[None])
+    return np.tanh(mean[0].numpy() + std * rng.standard_normal(mean.shape[-1]))
 
 
 def _f(x) -> str:

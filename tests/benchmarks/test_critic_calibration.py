@@ -32,3 +32,20 @@ def test_a_tiny_run_writes_one_row_per_checkpoint_and_a_png(tmp_path):
     # the step-0 row compares the pre-trained actor with itself
     assert rows[0]["greedy"]["drift"] == 0.0 and rows[0]["demos"]["drift"] == 0.0
     assert (out / "calibration.png").stat().st_size > 10_000
+
+
+def test_explore_with_zero_noise_is_the_greedy_action_and_with_noise_stays_in_bounds(tmp_path):
+    from learners.config import JobConfig
+    from learners.core import LearnerCore
+
+    demos = tmp_path / "demos"
+    record_demos("lift", 1, demos, noise=0.1, seed=0, overwrite=True)
+    cfg = JobConfig.model_validate({"task": "lift", "datasets": [str(demos)], "steps": 10})
+    core = LearnerCore(cfg, tmp_path / "run", resume=False)
+    obs = cc.load_demos(cfg.datasets, core.spec, cfg.reward).obs[:5]
+    rng = np.random.default_rng(0)
+    for o in obs:
+        np.testing.assert_allclose(cc.explore(core, o, 0.0, rng), core.actor.act(o), atol=1e-6)
+        noisy = cc.explore(core, o, 0.5, rng)
+        assert noisy.shape == (core.spec.action_dim,) and np.all(np.abs(noisy) <= 1)
+        assert not np.allclose(noisy, core.actor.act(o))
