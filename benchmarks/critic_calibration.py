@@ -15,7 +15,9 @@ failure, which bootstraps nothing past the horizon and so is a lower bound there
 the episode's outcome; on the demo states also the actor's advantage over the demos as the
 critic sees it and the squared distance of the greedy action from the demonstrated one; on
 the greedy episodes' states and the demo states, the squared distance of the greedy action
-from the pre-trained (behaviour-cloned) actor's ("drift").
+from the pre-trained (behaviour-cloned) actor's ("drift"), and the same on the states the
+pre-trained actor's own greedy episodes visited at step 0 ("drift_start": fixed states,
+near the demos, where the current policy's states may be far from them).
 
     .venv/bin/python -m benchmarks.critic_calibration --task lift --demos DEMOS \\
         --steps 15000 --every 2500 --episodes 10 --seed 0 --out runs/calib_lift
@@ -86,7 +88,8 @@ def drift(core, prior: torch.nn.Module, obs: np.ndarray) -> float:
     return float(((greedy(core.algo.actor, obs) - greedy(prior, obs)) ** 2).mean())
 
 
-def greedy_episodes(core, env, n: int, gamma: float, prior) -> dict:
+def greedy_episodes(core, env, n: int, gamma: float, prior) -> tuple[dict, np.ndarray]:
+    """The greedy policy on ``n`` evaluation seeds: its summary and the states it visited."""
     obs_l, act_l, rew_l, ep_l, succ_l, wins = [], [], [], [], [], 0
     for k in range(n):
         obs = env.reset(seed=EVAL_SEED_BASE + k)
@@ -103,7 +106,7 @@ def greedy_episodes(core, env, n: int, gamma: float, prior) -> dict:
     obs, act = np.array(obs_l), np.array(act_l)
     g = returns(np.array(rew_l), np.array(ep_l), gamma)
     out = {"success_rate": wins / n, **bias(core, obs, act, g, np.array(succ_l))}
-    return out | {"drift": drift(core, prior, obs)}
+    return out | {"drift": drift(core, prior, obs)}, obs
 
 
 def on_transitions(core, tr: Transitions, gamma: float) -> dict:
@@ -161,9 +164,15 @@ def main(argv: list[str] | None = None) -> None:
     jsonl = args.out / "calibration.jsonl"
     jsonl.write_text("")
 
+    start: list[np.ndarray] = []  # the states the pre-trained actor's greedy episodes visit
+
     def checkpoint(step: int) -> None:
-        row = {"step": step, "wall_s": round(time.time() - t0, 1),
-               "greedy": greedy_episodes(core, eval_env, args.episodes, gamma, prior),
+        wall = round(time.time() - t0, 1)
+        summary, visited = greedy_episodes(core, eval_env, args.episodes, gamma, prior)
+        if not start:
+            start.append(visited)
+        summary["drift_start"] = drift(core, prior, start[0])
+        row = {"step": step, "wall_s": wall, "greedy": summary,
                "demos": on_demos(core, demo_tr, gamma, prior)}  # fmt: skip
         if recent:
             row["train"] = on_transitions(core, Transitions.concat(recent), gamma)
@@ -176,8 +185,9 @@ def main(argv: list[str] | None = None) -> None:
               f" | train {_f(tr.get('success_rate'))} bias(s/f) {_f(tr.get('bias_success'))}/"
               f"{_f(tr.get('bias_failure'))} | demos bias {_f(row['demos']['bias'])} "
               f"adv(pi-demo) {_f(row['demos']['adv_pi_over_demo'])} "
-              f"bc_mse {_f(row['demos']['bc_mse'])} | drift greedy/demos "
-              f"{row['greedy']['drift']:.4f}/{row['demos']['drift']:.4f}", flush=True)  # fmt: skip
+              f"bc_mse {_f(row['demos']['bc_mse'])} | drift greedy/start/demos "
+              f"{row['greedy']['drift']:.4f}/{row['greedy']['drift_start']:.4f}/"
+              f"{row['demos']['drift']:.4f}", flush=True)  # fmt: skip
 
     checkpoint(0)
     rng = np.random.default_rng(args.seed)
@@ -225,7 +235,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     steps = [r["step"] for r in rows]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
     ax1.plot(steps, [r["greedy"]["success_rate"] for r in rows], "o-", label="greedy success")
     ax1.plot(steps, [r.get("train", {}).get("success_rate") for r in rows], "s--",
              label="training episodes' success")  # fmt: skip
@@ -242,6 +252,13 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     ax2.axhline(0, color="grey", lw=0.5)
     ax2.set(xlabel="env steps", title="min Q - discounted return (solid: episodes that succeeded)")
     ax2.legend(fontsize=7)
+    for key, part, label in (("greedy", "drift", "greedy policy's states"),
+                             ("greedy", "drift_start", "the pre-trained actor's states"),
+                             ("demos", "drift", "demo states")):  # fmt: skip
+        ys = [r[key].get(part) for r in rows]
+        ax3.plot(steps, [np.nan if y is None else y for y in ys], "o-", label=label)
+    ax3.set(xlabel="env steps", title="drift: mean (pi(s) - pi_0(s))^2, pi_0 pre-trained")
+    ax3.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

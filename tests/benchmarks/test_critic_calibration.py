@@ -31,6 +31,8 @@ def test_a_tiny_run_writes_one_row_per_checkpoint_and_a_png(tmp_path):
     assert demo["bias_failure"] is None and demo["bc_mse"] >= 0
     # the step-0 row compares the pre-trained actor with itself
     assert rows[0]["greedy"]["drift"] == 0.0 and rows[0]["demos"]["drift"] == 0.0
+    # 400 env steps are inside the critic warm-up (1,500): the actor is still the pre-trained one
+    assert all(r["greedy"]["drift_start"] == 0.0 and r["demos"]["drift"] == 0.0 for r in rows)
     assert (out / "calibration.png").stat().st_size > 10_000
 
 
