@@ -75,9 +75,9 @@ def greedy(actor: torch.nn.Module, obs: np.ndarray) -> np.ndarray:
 
 def bias(core, obs, act, g, success) -> dict:
     """Mean Q - G over all rows, the successful episodes' rows and the failed ones'."""
-    d = q_min(core, obs, act) - g
-    out = {"n": len(d), "q": float(q_min(core, obs, act).mean()), "g": float(g.mean())}
-    out["bias"] = float(d.mean())
+    q = q_min(core, obs, act)
+    d = q - g
+    out = {"n": len(d), "q": float(q.mean()), "g": float(g.mean()), "bias": float(d.mean())}
     for name, m in (("bias_success", success), ("bias_failure", ~success)):
         out[name] = float(d[m].mean()) if m.any() else None
     return out
@@ -114,12 +114,9 @@ def on_transitions(core, tr: Transitions, gamma: float) -> dict:
     ends = np.r_[tr.episode_index[1:] != tr.episode_index[:-1], True]
     won = {e for e, r, end in zip(tr.episode_index, tr.reward, ends, strict=True) if end and r > 0}
     success = np.array([e in won for e in tr.episode_index])
+    episodes = len(set(tr.episode_index))
     out = bias(core, tr.obs, tr.action, g, success)
-    out["episodes"], out["success_rate"] = (
-        len(set(tr.episode_index)),
-        len(won) / max(len(set(tr.episode_index)), 1),
-    )
-    return out
+    return out | {"episodes": episodes, "success_rate": len(won) / max(episodes, 1)}
 
 
 def on_demos(core, demos: Transitions, gamma: float, prior) -> dict:
@@ -152,6 +149,10 @@ def main(argv: list[str] | None = None) -> None:
         {"task": args.task, "datasets": [str(args.demos)], "steps": args.steps,
          "seed": args.seed, "learner": {"algo": "sac", **json.loads(args.learner)}}
     )  # fmt: skip
+    if cfg.learner.gripper_critic:
+        p.error(
+            "--learner: gripper_critic is not supported (its critics see the arm's actions only)"
+        )
     core = LearnerCore(cfg, args.out / "run", resume=False)
     gamma = core.lc.gamma
     demo_tr = load_demos(cfg.datasets, core.spec, cfg.reward)
