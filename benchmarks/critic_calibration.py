@@ -44,21 +44,9 @@ import torch
 
 from learners.config import JobConfig
 from learners.core import LearnerCore, load_demos
+from learners.onpolicy.core import demo_returns
 from robot_io.tasks import EVAL_SEED_BASE, make_env, train_seed_base
 from robot_io.transitions import Transitions
-
-
-def returns(rewards: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
-    """Discounted return from every step of each episode (rows in time order, episodes
-    contiguous), with nothing bootstrapped past an episode's last row."""
-    g = np.zeros(len(rewards))
-    acc = 0.0
-    for i in range(len(rewards) - 1, -1, -1):
-        if i == len(rewards) - 1 or episode[i + 1] != episode[i]:
-            acc = 0.0
-        acc = rewards[i] + gamma * acc
-        g[i] = acc
-    return g
 
 
 @torch.no_grad()
@@ -104,13 +92,13 @@ def greedy_episodes(core, env, n: int, gamma: float, prior) -> tuple[dict, np.nd
                 wins += bool(r.success)
                 break
     obs, act = np.array(obs_l), np.array(act_l)
-    g = returns(np.array(rew_l), np.array(ep_l), gamma)
+    g = demo_returns(rew_l, np.zeros(len(rew_l)), ep_l, gamma)
     out = {"success_rate": wins / n, **bias(core, obs, act, g, np.array(succ_l))}
     return out | {"drift": drift(core, prior, obs)}, obs
 
 
 def on_transitions(core, tr: Transitions, gamma: float) -> dict:
-    g = returns(tr.reward, tr.episode_index, gamma)
+    g = demo_returns(tr.reward, tr.done, tr.episode_index, gamma)
     ends = np.r_[tr.episode_index[1:] != tr.episode_index[:-1], True]
     won = {e for e, r, end in zip(tr.episode_index, tr.reward, ends, strict=True) if end and r > 0}
     success = np.array([e in won for e in tr.episode_index])

@@ -11,7 +11,8 @@ from demos.dataset import record_demos
 def test_returns_restart_at_each_episode_and_discount_a_success():
     rewards = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
     episode = np.array([0, 0, 0, 1, 1, 2, 2])
-    g = cc.returns(rewards, episode, 0.5)
+    # the diagnostic's G: learners.onpolicy.core.demo_returns, nothing bootstrapped at the ends
+    g = cc.demo_returns(rewards, np.zeros(len(rewards)), episode, 0.5)
     # episode 0 succeeds at its third step, episode 1 fails, episode 2 succeeds at its second
     np.testing.assert_allclose(g, [0.25, 0.5, 1.0, 0.0, 0.0, 0.5, 1.0])
 
