@@ -35,6 +35,11 @@ def test_a_tiny_run_writes_one_row_per_checkpoint_and_a_png(tmp_path):
     # 400 env steps are inside the critic warm-up (1,500): the actor is still the pre-trained one
     assert all(r["greedy"]["drift_start"] == 0.0 and r["demos"]["drift"] == 0.0 for r in rows)
     assert (out / "calibration.png").stat().st_size > 10_000
+    # each failed greedy episode is counted once, at a phase of lift's scripted expert
+    for r in rows:
+        g = r["greedy"]
+        assert sum(g["failed_at"].values()) == round(1 - g["success_rate"])
+        assert set(g["failed_at"]) <= {"approach", "descend", "grasp", "lift"}
 
 
 def test_explore_with_zero_noise_is_the_greedy_action_and_with_noise_stays_in_bounds(tmp_path):
