@@ -28,9 +28,7 @@ unchanged): does data near the greedy policy's actions, with the successes the c
 gets, keep the policy?
 
 ``--promote-successes`` adds each successful training episode to the offline (demo)
-buffer, where the BC term and the demo half of each batch see it. ``--ibrl`` acts, and
-bootstraps, with the better of the actor's and the frozen cloned actor's proposals by min Q
-(IBRL, Hu et al. 2024).
+buffer, where the BC term and the demo half of each batch see it.
 
 Each greedy episode that fails is counted at the furthest phase of the task's scripted
 expert that its scene reached (stack: ``approach`` = cube A never held, ``lift``, ``carry``,
@@ -86,8 +84,8 @@ def drift(core, prior: torch.nn.Module, obs: np.ndarray) -> float:
     return float(((greedy(core.algo.actor, obs) - greedy(prior, obs)) ** 2).mean())
 
 
-def greedy_episodes(core, env, n: int, gamma: float, prior, act) -> tuple[dict, np.ndarray]:
-    """The greedy policy ``act`` on ``n`` evaluation seeds: its summary (with, per failed
+def greedy_episodes(core, env, n: int, gamma: float, prior) -> tuple[dict, np.ndarray]:
+    """The greedy policy on ``n`` evaluation seeds: its summary (with, per failed
     episode, the furthest phase of the task's scripted expert that the scene reached, e.g.
     stack's ``lower``: cube A held above cube B, never set down) and the states it visited."""
     expert = make_expert(env)
@@ -96,7 +94,7 @@ def greedy_episodes(core, env, n: int, gamma: float, prior, act) -> tuple[dict, 
         obs = env.reset(seed=EVAL_SEED_BASE + k)
         start, furthest = len(obs_l), 0
         while True:
-            a = act(obs)
+            a = core.actor.act(obs)
             r = env.step(a)
             obs_l.append(obs), act_l.append(a), rew_l.append(r.reward), ep_l.append(k)
             obs = r.obs
@@ -150,9 +148,6 @@ def main(argv: list[str] | None = None) -> None:
                    help="collect with tanh(mean + N(0, S)) instead of the policy's own std")  # fmt: skip
     p.add_argument("--promote-successes", action="store_true",
                    help="successful training episodes join the demos' (offline) buffer")  # fmt: skip
-    p.add_argument("--ibrl", action="store_true",
-                   help="IBRL (Hu et al. 2024): act and bootstrap with the better of the "
-                   "actor's and the frozen cloned actor's proposals by min Q")  # fmt: skip
     p.add_argument("--out", required=True, type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -173,18 +168,6 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.time()
     core.pretrain()
     prior = copy.deepcopy(core.algo.actor)
-    picks = [0, 0]  # IBRL: the cloned actor's proposals taken, proposals made
-    if args.ibrl:
-        ibrl_bootstrap(prior)
-
-    def act_greedy(obs):
-        return ibrl(core, prior, obs, None, None, picks) if args.ibrl else core.actor.act(obs)
-
-    def act_train(obs):
-        if args.ibrl:
-            return ibrl(core, prior, obs, args.explore_std, rng, picks)
-        return explore(core, obs, args.explore_std, rng)
-
     rows, recent = [], []
     jsonl = args.out / "calibration.jsonl"
     jsonl.write_text("")
@@ -193,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
 
     def checkpoint(step: int) -> None:
         wall = round(time.time() - t0, 1)
-        summary, visited = greedy_episodes(core, eval_env, args.episodes, gamma, prior, act_greedy)
+        summary, visited = greedy_episodes(core, eval_env, args.episodes, gamma, prior)
         if not start:
             start.append(visited)
         summary["drift_start"] = drift(core, prior, start[0])
@@ -201,9 +184,6 @@ def main(argv: list[str] | None = None) -> None:
                "demos": on_demos(core, demo_tr, gamma, prior)}  # fmt: skip
         if recent:
             row["train"] = on_transitions(core, Transitions.concat(recent), gamma)
-        if args.ibrl:
-            row["ibrl_prior_share"] = picks[0] / max(picks[1], 1)
-            picks[:] = [0, 0]
         rows.append(row)
         with jsonl.open("a") as f:
             f.write(json.dumps(row) + "\n")
@@ -215,9 +195,7 @@ def main(argv: list[str] | None = None) -> None:
               f"adv(pi-demo) {_f(row['demos']['adv_pi_over_demo'])} "
               f"bc_mse {_f(row['demos']['bc_mse'])} | drift greedy/start/demos "
               f"{row['greedy']['drift']:.4f}/{row['greedy']['drift_start']:.4f}/"
-              f"{row['demos']['drift']:.4f}"
-              + f" | failed at {row['greedy']['failed_at']}"
-              + (f" | prior's share {row['ibrl_prior_share']:.2f}" if args.ibrl else ""),
+              f"{row['demos']['drift']:.4f} | failed at {row['greedy']['failed_at']}",
               flush=True)  # fmt: skip
 
     checkpoint(0)
@@ -225,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
     episode, base = 0, train_seed_base(args.seed)
     obs, ep = env.reset(seed=base), []
     for step in range(1, args.steps + 1):
-        a = act_train(obs)
+        a = explore(core, obs, args.explore_std, rng)
         r = env.step(a)
         tr = Transitions.one(obs, a, r.reward, r.obs, r.terminated, False, episode)
         core.add(tr)
@@ -255,43 +233,6 @@ def explore(core: LearnerCore, obs: np.ndarray, std: float | None, rng) -> np.nd
         return core.actor.act(obs, deterministic=False)
     mean, _ = core.algo.actor.dist_params(torch.as_tensor(obs, dtype=torch.float32)[None])
     return np.tanh(mean[0].numpy() + std * rng.standard_normal(mean.shape[-1]))
-
-
-@torch.no_grad()
-def ibrl(core, prior, obs, std, rng, picks) -> np.ndarray:
-    """IBRL's action selection: the actor's proposal (its mean, or with ``rng`` its sample /
-    the explore noise) against the cloned actor's (its mean, plus the same noise when
-    exploring), whichever has the larger min Q."""
-    o = torch.as_tensor(obs, dtype=torch.float32)[None]
-    if rng is None:
-        a_rl = core.algo.actor(o)[0].numpy()
-        a_bc = prior(o)[0].numpy()
-    else:
-        a_rl = explore(core, obs, std, rng)
-        mean, _ = prior.dist_params(o)
-        noise = 0.1 if std is None else std
-        a_bc = np.tanh(mean[0].numpy() + noise * rng.standard_normal(mean.shape[-1]))
-    q = q_min(core, np.repeat(obs[None], 2, 0), np.stack([a_rl, a_bc]))
-    picks[0] += int(q[1] > q[0])
-    picks[1] += 1
-    return (a_bc if q[1] > q[0] else a_rl).astype(np.float32)
-
-
-def ibrl_bootstrap(prior: torch.nn.Module) -> None:
-    """IBRL's target: ``r + gamma * max(Q'(s', a'_rl), Q'(s', a'_bc))``, each the min over
-    the target critics (entropy not backed up, as the defaults), by replacing the SAC
-    module's ``td_target`` for this process."""
-    import learners.sac as sac_mod
-
-    def td_target(sac, batch):
-        with torch.no_grad():
-            next_a, _, _ = sac.actor.sample(batch.next_obs)
-            q_rl = sac.critic_target(batch.next_obs, next_a).min(dim=0).values
-            q_bc = sac.critic_target(batch.next_obs, prior(batch.next_obs)).min(dim=0).values
-            q_next = torch.maximum(q_rl, q_bc)
-            return batch.reward + sac.cfg.gamma * (1.0 - batch.done) * q_next
-
-    sac_mod.td_target = td_target
 
 
 def _f(x) -> str:
