@@ -16,7 +16,8 @@ wall-clock) and ``curves.png``; with ``--speed-rounds``, the side-by-side PPO sp
 The per-step variants (Q actor-critic per step, TD(lambda), Konda-Tsitsiklis) update after
 every env step: with one env (CartPole, the study's form) a few hundred env steps/s here, so
 on Acrobot and LunarLander they run 8 envs, each with its own traces (``PRESETS``);
-``--steps`` and ``--methods`` cut the table down. Resumable: a run
+``--steps`` and ``--methods`` cut the table down (a budget other than ``BUDGETS``' keeps its
+runs apart: ``<name>_s<seed>_<steps/1000>k``). Resumable: a run
 whose ``result.json`` exists is read back, not run again, so the table can be built over
 several invocations (one env or a few seeds at a time) and then written whole; each
 finished run's result is also kept in ``docs/results/onpolicy/<env>/`` (``--record``) and
@@ -273,13 +274,14 @@ def main() -> None:
     jobs = []
     for env in args.envs:
         steps = args.steps or BUDGETS[env]
+        tag = "" if steps == BUDGETS[env] else f"_{steps // 1000}k"  # its own dir and record
         for name in names:
             for seed in args.seeds:
                 jobs.append({"env": env, "name": name, "seed": seed, "steps": steps,
                              "eval_every": max(steps // args.evals, 1),
                              "eval_episodes": args.eval_episodes,
                              "final_episodes": args.final_episodes, "record": args.record,
-                             "dir": str(out / env / f"{name.replace(' ', '_')}_s{seed}")})  # fmt: skip
+                             "dir": str(out / env / f"{name.replace(' ', '_')}_s{seed}{tag}")})  # fmt: skip
     t0 = time.time()
     if args.report:  # the finished runs only, nothing run
         results = [s for s in map(_finished, jobs) if s is not None]
