@@ -39,13 +39,7 @@ from learners.networks import build_actor
 from robot_io.client import PolicySlot, RobotClient
 from robot_io.link import Keys
 from robot_io.liveness import Presence, process_usage
-from robot_io.messages import (
-    Metrics,
-    Observation,
-    PolicyWeights,
-    TransitionBatch,
-    encode,
-)
+from robot_io.messages import Metrics, Observation, PolicyWeights, TransitionBatch, encode
 from robot_io.safety import SafetyLayer
 from robot_io.tasks import (
     EVAL_EPISODE_BASE,
@@ -115,8 +109,9 @@ class Actor:
         self.swap_latencies: list[float] = []
         self.swap_delivery: list[float] = []
         self.rng = np.random.default_rng(job.seed + 7919 * index)
-        # the policy's exploration noise, one stream across weight swaps
+        # the policy's exploration noise (at SAC's explore_std if set), one stream across swaps
         self.noise_rng = np.random.default_rng([job.seed, index, 1])
+        self.explore_std = getattr(job.learner, "explore_std", None)
         self.random_steps = getattr(job.learner, "random_steps", 0)
         self.train_steps = 0
         self.sent = 0  # transitions numbered 0 .. sent-1 have been published
@@ -169,7 +164,8 @@ class Actor:
         msg, arrived = got
         module = load_policy(msg, into=self._module)
         if module is not self._module:
-            self._module, self.policy = module, fast_policy(module, self.noise_rng)
+            self._module = module
+            self.policy = fast_policy(module, self.noise_rng, self.explore_std)
         self.version = msg.version
         self.counters["policy_swaps"] += 1
         self.swap_latencies.append(time.time() - msg.stamp)

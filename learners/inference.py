@@ -90,13 +90,16 @@ class NumpyActor:
 
     The deterministic action is ``tanh(mean)``, as ``TanhGaussianActor.act``; a sample is
     ``tanh(mean + std * eps)`` with ``eps`` drawn from ``rng``, a numpy Generator (torch's
-    ``act`` draws from torch's RNG instead). It holds views of the module's tensors, so a
-    change to them in place shows through.
+    ``act`` draws from torch's RNG instead), and ``std`` the actor's own, or ``explore_std``
+    where one is given (``SACConfig.explore_std``). It holds views of the module's tensors,
+    so a change to them in place shows through.
     """
 
-    def __init__(self, actor: TanhGaussianActor, rng: np.random.Generator | None = None):
+    def __init__(self, actor: TanhGaussianActor, rng: np.random.Generator | None = None,
+                 explore_std: float | None = None):  # fmt: skip
         self.action_dim = actor.action_dim
         self.rng = rng if rng is not None else np.random.default_rng()
+        self.explore_std = explore_std
         self.mlp = _NumpyMLP(actor)
 
     def _out(self, obs) -> np.ndarray:
@@ -111,7 +114,10 @@ class NumpyActor:
     def act(self, obs, deterministic: bool = True) -> np.ndarray:
         if deterministic:
             return np.tanh(self._out(obs)[: self.action_dim])
-        mean, std = self.mean_std(obs)
+        if self.explore_std is None:
+            mean, std = self.mean_std(obs)
+        else:
+            mean, std = self._out(obs)[: self.action_dim], np.float32(self.explore_std)
         eps = self.rng.standard_normal(self.action_dim, dtype=np.float32)
         return np.tanh(mean + std * eps)
 
@@ -120,9 +126,10 @@ class NumpyHybridActor:
     """``act(obs, deterministic)`` of a :class:`~learners.networks.HybridActor`, in numpy:
     the arm as :class:`NumpyActor`, the gripper the grasp critic's greedy command."""
 
-    def __init__(self, actor: HybridActor, rng: np.random.Generator | None = None):
+    def __init__(self, actor: HybridActor, rng: np.random.Generator | None = None,
+                 explore_std: float | None = None):  # fmt: skip
         self.action_dim = actor.action_dim
-        self.arm = NumpyActor(actor.arm, rng)
+        self.arm = NumpyActor(actor.arm, rng, explore_std)
         self.grasp = _NumpyMLP(actor.grasp)
         self.commands = np.asarray(GRIPPER_COMMANDS, dtype=np.float32)
 
@@ -173,13 +180,20 @@ class NumpyGaussianHead:
         return self.to_env(self.mean(obs)) if deterministic else self.sample(obs)[1]
 
 
-def fast_policy(actor: nn.Module, rng: np.random.Generator | None = None):
+def fast_policy(actor: nn.Module, rng: np.random.Generator | None = None,
+                explore_std: float | None = None):  # fmt: skip
     """The numpy form of ``actor`` where :func:`supports` says there is one, else ``actor``
-    itself. Either has ``act(obs, deterministic)``."""
+    itself. Either has ``act(obs, deterministic)``. ``explore_std`` (SAC's actor only):
+    sampled actions at that fixed std (:class:`NumpyActor`); an actor without a numpy form
+    then refuses, so no job explores otherwise than its config says."""
+    if type(actor) is TanhGaussianHead:
+        return NumpyGaussianHead(actor, rng) if supports(actor) else actor
     if not supports(actor):
+        if explore_std is not None:
+            raise ValueError(f"explore_std needs a CPU fp32 actor, not this {type(actor).__name__}")
         return actor
-    numpy_form = {TanhGaussianHead: NumpyGaussianHead, HybridActor: NumpyHybridActor}
-    return numpy_form.get(type(actor), NumpyActor)(actor, rng)
+    cls = NumpyHybridActor if type(actor) is HybridActor else NumpyActor
+    return cls(actor, rng, explore_std)
 
 
 def build_policy(config: dict) -> nn.Module:

@@ -124,6 +124,14 @@ class SACConfig(Config):
     random_steps: int = Field(0, ge=0)
     """Uniform-random actions before the policy acts. SB3: 100, CleanRL: 5,000; with demos the
     (pre-trained) policy already acts sensibly, so 0."""
+    explore_std: float | None = Field(None, gt=0, le=1)
+    """Training actions as fixed Gaussian noise on the greedy one: ``tanh(mean + explore_std *
+    N(0, 1))`` on the actor's pre-squash mean, in place of a sample at the actor's own learned
+    std (the gripper of ``gripper_critic`` is unaffected). None: SAC's sample. TD3 (Fujimoto
+    et al. 2018) explores with N(0, 0.1) on its deterministic action. Measured on stack with
+    its 20 demos (docs/BENCHMARKS.md, "Critic calibration"): SAC's sample moves the data off
+    the cloned policy and the grasp breaks first (greedy 0.35 -> 0.10-0.25 by 40k); 0.1 with
+    ``actor_lr`` 1e-5 kept it near (0.50-0.75 from 40-65k, both seeds)."""
     buffer_capacity: int = Field(1_000_000, ge=1, le=100_000_000)
     """Online buffer size (SB3/HIL-SERL default)."""
     obs_norm: bool = True

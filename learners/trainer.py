@@ -129,7 +129,9 @@ def _sac_loop(core: LearnerCore, eval_env, log: MetricsLog, t0: float, progress:
 
     env = make_env(spec, reward=cfg.reward, terminate_on_success=True)
     rng = np.random.default_rng(cfg.seed)
-    policy = core.actor
+    policy = core.actor  # SAC's sample; at a fixed std, the numpy form (views: updates show)
+    if core.lc.explore_std is not None:
+        policy = fast_policy(core.actor, rng, core.lc.explore_std)
     bar = _Progress(cfg.steps, f"sac {spec.name}", progress)
     episode, ep_seed = 0, train_seed_base(cfg.seed)
     obs = env.reset(seed=ep_seed)

@@ -53,6 +53,29 @@ def test_sample_is_the_tanh_gaussian_of_the_module(layer_norm):
         np.testing.assert_allclose(a, want, atol=TOL)
 
 
+def test_a_fixed_explore_std_replaces_the_learned_one_in_samples_only():
+    """``SACConfig.explore_std``: samples are tanh(mean + s * eps) at that s, whatever the
+    actor's own std; the deterministic action and the hybrid's gripper are unchanged."""
+    actor = _actor(False)
+    fast = fast_policy(actor, np.random.default_rng(3), explore_std=0.05)
+    noise = np.random.default_rng(3)
+    spreads = []
+    for o in _obs():
+        a = fast.act(o, deterministic=False)
+        with torch.no_grad():
+            mean, log_std = actor.dist_params(torch.as_tensor(o)[None])
+        eps = noise.standard_normal(ACT, dtype=np.float32)
+        np.testing.assert_allclose(a, np.tanh(mean[0].numpy() + 0.05 * eps), atol=TOL)
+        np.testing.assert_allclose(fast.act(o), actor.act(o, deterministic=True), atol=TOL)
+        spreads.append(float(log_std.exp().mean()))
+    assert min(spreads) > 0.1  # the actor's own std is not 0.05: the test tells them apart
+
+
+def test_explore_std_without_a_numpy_form_is_refused():
+    with pytest.raises(ValueError, match="explore_std"):
+        fast_policy(_actor(False).double(), explore_std=0.1)
+
+
 def test_views_follow_in_place_updates_of_the_module():
     actor, other = _actor(False, seed=0), _actor(False, seed=1)
     fast = fast_policy(actor)
@@ -146,3 +169,32 @@ def test_a_hybrid_actor_in_numpy_acts_as_the_module_and_travels_as_weights():
     assert isinstance(module, HybridActor) and module.config() == hybrid.config()
     o = _obs(1)[0]
     np.testing.assert_allclose(module.act(o), hybrid.act(o), atol=TOL)
+
+
+def test_an_actor_of_a_job_with_explore_std_explores_at_that_std(link):
+    """The job's ``learner.explore_std`` reaches the actor process: once weights arrive, its
+    training actions are tanh(mean + 0.1 * eps) from its own noise stream, and evaluation
+    actions the greedy ones."""
+    from learners.actor import Actor
+    from learners.config import JobConfig
+    from robot_io.link import Keys
+    from robot_io.messages import encode
+
+    job = JobConfig(seed=5, learner={"hidden": (32, 32), "explore_std": 0.1})
+    actor = Actor(link(), Keys("explore"), job)
+    module = actor.expected_policy()
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    actor.slot.offer(encode(_weights(module, 1)))
+    actor.maybe_swap()
+    assert actor.version == 1
+    noise = np.random.default_rng([5, 0, 1])  # the actor's noise stream
+    obs = np.random.default_rng(2).normal(size=(8, module.obs_dim)).astype(np.float32)
+    for o in obs:
+        a = actor._act(o, deterministic=False)
+        with torch.no_grad():
+            mean, _ = module.dist_params(torch.as_tensor(o)[None])
+        eps = noise.standard_normal(module.action_dim, dtype=np.float32)
+        np.testing.assert_allclose(a, np.tanh(mean[0].numpy() + 0.1 * eps), atol=TOL)
+        np.testing.assert_allclose(actor._act(o, True), module.act(o, True), atol=TOL)
