@@ -15,6 +15,8 @@ import threading
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from learners.config import JobConfig
 from service.roles import stop_leftovers
 from service.runner import JobRunner
@@ -110,7 +112,11 @@ class Supervisor:
             if free <= 0 or not self.settings.start_jobs:
                 continue
             for job in self.store.jobs_in({JobState.queued})[:free]:
-                self._launch(job)
+                try:
+                    self._launch(job)
+                except Exception as e:  # one job that cannot start must not stop the others
+                    self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
+                                          reason=f"could not start: {e!r}")  # fmt: skip
 
     def _launch(self, job) -> None:
         paths = []
@@ -131,9 +137,14 @@ class Supervisor:
                 return
             logs += [str(f) for f in found]
         # the run's job.json names the data by path: the processes read files, not the store
-        spec = JobConfig.model_validate(job.spec).model_copy(
-            update={"datasets": paths, "warm_start": logs}
-        )
+        try:
+            spec = JobConfig.model_validate(job.spec)
+        except ValidationError as e:  # stored by an older version whose options are gone
+            where = "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
+            self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
+                                  reason=f"its spec no longer validates ({where})")  # fmt: skip
+            return
+        spec = spec.model_copy(update={"datasets": paths, "warm_start": logs})
         port = self.port_for()
         if port is None:  # stays queued; tried again at the next pass
             return

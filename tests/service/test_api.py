@@ -208,6 +208,33 @@ def test_a_service_restart_mid_job_resumes_it(tmp_path, lift_demos):
         svc.stop()
 
 
+def test_a_stored_job_whose_spec_no_longer_validates_fails_and_the_next_one_runs(
+    tmp_path, lift_demos
+):
+    """A job queued by an older version, with an option since removed, must not stop the
+    supervisor (it did: its thread died on the ValidationError and no job ever started
+    again): the job fails with the field named, and a job submitted after it runs."""
+    from service.store import open_store
+
+    data = tmp_path / "data"
+    store = open_store(f"sqlite:///{(data / 'hilserve.db').resolve()}")
+    old = {**TINY, "steps": 100, "learner": {**TINY["learner"], "bc_std": True}}
+    store.add_job("20200101-000000-0ld000", old, str(data / "jobs" / "old"))
+    store.close()
+    svc = Service(data)
+    svc.start()
+    try:
+        with svc.client() as c:
+            stale = wait_job(c, "20200101-000000-0ld000", {"failed", "succeeded"}, 60)
+            assert stale["state"] == "failed", stale
+            assert "no longer validates" in stale["reason"] and "bc_std" in stale["reason"]
+            ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
+            done = wait_job(c, submit(c, ds["id"], 200)["id"], {"succeeded", "failed"})
+            assert done["state"] == "succeeded", done
+    finally:
+        svc.stop()
+
+
 def test_token_is_required_when_set(tmp_path):
     svc = Service(tmp_path / "data", token="s3cret")
     svc.start()
