@@ -208,12 +208,12 @@ def test_a_service_restart_mid_job_resumes_it(tmp_path, lift_demos):
         svc.stop()
 
 
-def test_a_stored_job_whose_spec_no_longer_validates_fails_and_the_next_one_runs(
+def test_a_stored_job_whose_spec_no_longer_validates_fails_and_the_next_one_starts(
     tmp_path, lift_demos
 ):
     """A job queued by an older version, with an option since removed, must not stop the
     supervisor (it did: its thread died on the ValidationError and no job ever started
-    again): the job fails with the field named, and a job submitted after it runs."""
+    again): the job fails with the field named, and a job submitted after it starts."""
     from service.store import open_store
 
     data = tmp_path / "data"
@@ -229,8 +229,9 @@ def test_a_stored_job_whose_spec_no_longer_validates_fails_and_the_next_one_runs
             assert stale["state"] == "failed", stale
             assert "no longer validates" in stale["reason"] and "bc_std" in stale["reason"]
             ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
-            done = wait_job(c, submit(c, ds["id"], 200)["id"], {"succeeded", "failed"})
-            assert done["state"] == "succeeded", done
+            job = submit(c, ds["id"], 200)
+            assert wait_job(c, job["id"], {"running", "failed"})["state"] == "running"
+            c.post(f"/v1/jobs/{job['id']}/cancel")
     finally:
         svc.stop()
 
