@@ -22,10 +22,11 @@ near the demos, where the current policy's states may be far from them).
     .venv/bin/python -m benchmarks.critic_calibration --task lift --demos DEMOS \\
         --steps 15000 --every 2500 --episodes 10 --seed 0 --out runs/calib_lift
 
-``--explore-std S`` collects the training data with the greedy action's pre-squash mean
-plus Gaussian noise of std ``S`` in place of the policy's own sample (the learner is
-unchanged): does data near the greedy policy's actions, with the successes the cloned mean
-gets, keep the policy?
+The training data are collected as ``hilserve train`` collects them
+(``learners.trainer.training_policy``): with ``--learner '{"explore_std": S}'`` the greedy
+action's pre-squash mean plus Gaussian noise of std ``S`` (stack's own default, its task
+spec's ``learner_defaults``; ``{"explore_std": null, "actor_lr": 1e-4}`` is SAC's sample
+there).
 
 ``--promote-successes`` adds each successful training episode to the offline (demo)
 buffer, where the BC term and the demo half of each batch see it.
@@ -53,6 +54,7 @@ from demos.experts import make_expert
 from learners.config import JobConfig
 from learners.core import LearnerCore, load_demos
 from learners.onpolicy.core import demo_returns
+from learners.trainer import training_policy
 from robot_io.tasks import EVAL_SEED_BASE, make_env, train_seed_base
 from robot_io.transitions import Transitions
 
@@ -144,8 +146,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=10, help="greedy episodes per checkpoint")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--learner", default="{}", help="JSON overrides of the SAC config")
-    p.add_argument("--explore-std", type=float, default=None,
-                   help="collect with tanh(mean + N(0, S)) instead of the policy's own std")  # fmt: skip
     p.add_argument("--promote-successes", action="store_true",
                    help="successful training episodes join the demos' (offline) buffer")  # fmt: skip
     p.add_argument("--out", required=True, type=Path)
@@ -199,11 +199,11 @@ def main(argv: list[str] | None = None) -> None:
               flush=True)  # fmt: skip
 
     checkpoint(0)
-    rng = np.random.default_rng(args.seed)
+    policy = training_policy(core, np.random.default_rng(args.seed))
     episode, base = 0, train_seed_base(args.seed)
     obs, ep = env.reset(seed=base), []
     for step in range(1, args.steps + 1):
-        a = explore(core, obs, args.explore_std, rng)
+        a = policy.act(obs, deterministic=False)
         r = env.step(a)
         tr = Transitions.one(obs, a, r.reward, r.obs, r.terminated, False, episode)
         core.add(tr)
@@ -223,16 +223,6 @@ def main(argv: list[str] | None = None) -> None:
     env.close()
     eval_env.close()
     plot(rows, args.out / "calibration.png", f"critic calibration, SAC + demos on {args.task}")
-
-
-@torch.no_grad()
-def explore(core: LearnerCore, obs: np.ndarray, std: float | None, rng) -> np.ndarray:
-    """The training action: the policy's sample, or with ``std`` the pre-squash mean plus
-    Gaussian noise of that std (the data then lie near the greedy policy's actions)."""
-    if std is None:
-        return core.actor.act(obs, deterministic=False)
-    mean, _ = core.algo.actor.dist_params(torch.as_tensor(obs, dtype=torch.float32)[None])
-    return np.tanh(mean[0].numpy() + std * rng.standard_normal(mean.shape[-1]))
 
 
 def _f(x) -> str:

@@ -117,6 +117,15 @@ def _bc_loop(core: LearnerCore, eval_env, log: MetricsLog, t0: float, progress: 
     return timers
 
 
+def training_policy(core: LearnerCore, rng: np.random.Generator):
+    """What collects SAC's training data: the actor's own sample (torch's RNG), or with
+    ``explore_std`` its numpy form at that fixed std, drawing from ``rng`` (views of the
+    module: updates show)."""
+    if core.lc.explore_std is None:
+        return core.actor
+    return fast_policy(core.actor, rng, core.lc.explore_std)
+
+
 def _sac_loop(core: LearnerCore, eval_env, log: MetricsLog, t0: float, progress: bool) -> dict:
     cfg, spec = core.cfg, core.spec
     timers = {"env_s": 0.0, "update_s": 0.0, "eval_s": 0.0, "pretrain_s": 0.0}
@@ -129,9 +138,7 @@ def _sac_loop(core: LearnerCore, eval_env, log: MetricsLog, t0: float, progress:
 
     env = make_env(spec, reward=cfg.reward, terminate_on_success=True)
     rng = np.random.default_rng(cfg.seed)
-    policy = core.actor  # SAC's sample; at a fixed std, the numpy form (views: updates show)
-    if core.lc.explore_std is not None:
-        policy = fast_policy(core.actor, rng, core.lc.explore_std)
+    policy = training_policy(core, rng)
     bar = _Progress(cfg.steps, f"sac {spec.name}", progress)
     episode, ep_seed = 0, train_seed_base(cfg.seed)
     obs = env.reset(seed=ep_seed)

@@ -40,20 +40,3 @@ def test_a_tiny_run_writes_one_row_per_checkpoint_and_a_png(tmp_path):
         g = r["greedy"]
         assert sum(g["failed_at"].values()) == round(1 - g["success_rate"])
         assert set(g["failed_at"]) <= {"approach", "descend", "grasp", "lift"}
-
-
-def test_explore_with_zero_noise_is_the_greedy_action_and_with_noise_stays_in_bounds(tmp_path):
-    from learners.config import JobConfig
-    from learners.core import LearnerCore
-
-    demos = tmp_path / "demos"
-    record_demos("lift", 1, demos, noise=0.1, seed=0, overwrite=True)
-    cfg = JobConfig.model_validate({"task": "lift", "datasets": [str(demos)], "steps": 10})
-    core = LearnerCore(cfg, tmp_path / "run", resume=False)
-    obs = cc.load_demos(cfg.datasets, core.spec, cfg.reward).obs[:5]
-    rng = np.random.default_rng(0)
-    for o in obs:
-        np.testing.assert_allclose(cc.explore(core, o, 0.0, rng), core.actor.act(o), atol=1e-6)
-        noisy = cc.explore(core, o, 0.5, rng)
-        assert noisy.shape == (core.spec.action_dim,) and np.all(np.abs(noisy) <= 1)
-        assert not np.allclose(noisy, core.actor.act(o))

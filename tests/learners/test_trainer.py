@@ -121,3 +121,27 @@ def test_a_grasp_critic_job_trains_evaluates_and_exports_its_hybrid_policy(tmp_p
     assert isinstance(actor, HybridActor) and meta["actor"]["kind"] == "hybrid_gripper"
     a = actor.act(np.zeros(actor.obs_dim, np.float32))
     assert a.shape == (7,) and a[-1] in GRIPPER_COMMANDS
+
+
+def test_the_training_policy_explores_at_the_configs_fixed_std(tmp_path, lift_demos):
+    """``hilserve train`` collects with the actor's own sample, or with ``explore_std`` its
+    numpy form at that std, on views of the module (the learner's updates show)."""
+    from learners.core import LearnerCore
+    from learners.inference import NumpyActor
+    from learners.trainer import training_policy
+
+    def core(learner: dict) -> LearnerCore:
+        cfg = JobConfig.model_validate({"task": "lift", "datasets": [str(lift_demos)],
+                                        "steps": 10, "learner": learner})  # fmt: skip
+        return LearnerCore(cfg, tmp_path / str(len(learner)), resume=False)
+
+    own = core({})
+    assert training_policy(own, np.random.default_rng(0)) is own.actor
+    fixed = core({"explore_std": 0.2})
+    policy = training_policy(fixed, np.random.default_rng(0))
+    assert isinstance(policy, NumpyActor) and policy.explore_std == 0.2
+    o = np.zeros(fixed.spec.obs_dim, dtype=np.float32)
+    with torch.no_grad():
+        for p in fixed.algo.actor.parameters():  # in place, as an optimizer step
+            p.add_(0.1)
+    np.testing.assert_allclose(policy.act(o), fixed.actor.act(o, deterministic=True), atol=1e-4)
