@@ -33,10 +33,6 @@ def tasks() -> None:
         )  # fmt: skip
     console.print(table)
     console.print("and gym:<gymnasium env id> for any other gymnasium env (`hilserve robot`)")
-    for spec in TASKS.values():  # a task's override of the recipe, where a job leaves it out
-        for algo, over in spec.learner_defaults.items():
-            sets = ", ".join(f"{k}={v}" for k, v in over.items())
-            console.print(f"{spec.name}: {algo} learner defaults {sets}", soft_wrap=True)
 
 
 @demos_app.command("record")

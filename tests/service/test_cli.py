@@ -147,7 +147,6 @@ def test_tasks_lists_the_registry():
     out = _run("tasks").stdout
     for name in ("lift", "stack", "pick_place_can"):
         assert name in out
-    assert "stack: sac learner defaults explore_std=0.1, actor_lr=1e-05" in out
     assert shutil.which(HILSERVE)
 
 
