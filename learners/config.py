@@ -120,10 +120,8 @@ class JobConfig(Config):
     task: str = Field("lift", json_schema_extra={"enum": JOB_TASKS})
     """Registered task name (``hilserve tasks``, ``GET /v1/tasks``) with continuous actions
     (SAC and BC act in a box; the discrete gymnasium tasks are the on-policy trainer's)."""
-    learner: LearnerConfig = Field(default_factory=SACConfig, validate_default=True)
-    """The learning algorithm and its settings, chosen by ``algo``; a setting left out takes
-    the task's own default where its spec has one (``TaskSpec.learner_defaults``: stack's
-    SAC explores at a fixed std), else the algorithm's."""
+    learner: LearnerConfig = Field(default_factory=SACConfig)
+    """The learning algorithm and its settings, chosen by ``algo``."""
     datasets: list[str] = Field(default_factory=list, max_length=64, validate_default=True)
     """Demonstrations for the offline buffer: dataset ids on the service (``POST
     /v1/datasets`` first), dataset directories for ``hilserve run`` and ``train``."""
@@ -205,18 +203,6 @@ class JobConfig(Config):
             raise ValueError(f"unknown task {v!r}; registered: {', '.join(JOB_TASKS)}, or "
                              "gym:<gymnasium env id>")  # fmt: skip
         return v
-
-    @field_validator("learner")
-    @classmethod
-    def _task_defaults(cls, v, info: ValidationInfo):
-        """The task's learner defaults (``TaskSpec.learner_defaults``) under the fields the
-        config left out; a saved config has every field set, so it reloads as it ran."""
-        spec = TASKS.get(info.data.get("task"))  # a gym:<id> task has none
-        over = spec.learner_defaults.get(v.algo, {}) if spec is not None else {}
-        unset = {k: x for k, x in over.items() if k not in v.model_fields_set}
-        if not unset:
-            return v
-        return type(v).model_validate(v.model_dump(include=v.model_fields_set) | unset)
 
     @field_validator("learner")
     @classmethod

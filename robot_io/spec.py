@@ -94,10 +94,6 @@ class TaskSpec:
         info_keys: ``info`` values recorded with demonstrations (``complementary_info.<key>``,
             as LeRobot's ``gym_manipulator`` records them).
         gripper: where the observation shows the gripper's state (None: it does not say).
-        learner_defaults: per learner ``algo``, the settings a job of this task gets where
-            its config leaves them out (``{"sac": {"explore_std": 0.1}}``): the task's
-            override of the one recipe, each with the measurement that asked for it. A job
-            that sets a field keeps its own value.
     """
 
     name: str
@@ -119,7 +115,6 @@ class TaskSpec:
     env_action_high: tuple[float, ...] = ()
     info_keys: tuple[str, ...] = ()
     gripper: GripperSense | None = None
-    learner_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def obs_dim(self) -> int:

@@ -166,12 +166,6 @@ TASKS: dict[str, TaskSpec] = {
         control_freq=20.0,
         description="Stack the red cube on the green cube.",
         gripper=PANDA_GRIPPER,
-        # SAC's sample moved the data off the cloned policy and broke the grasp (greedy 45%
-        # -> 15-25% for 40k env steps, 46% at 100k); exploring at std 0.1 on the greedy
-        # mean with a 10x slower actor held 40-55% and ended at 64% of 50 fresh seeds
-        # (seed 0, through the service; 0.35 -> 0.50-0.75 on two seeds of
-        # benchmarks.critic_calibration): docs/RESULTS.md, "Exploration at a fixed std"
-        learner_defaults={"sac": {"explore_std": 0.1, "actor_lr": 1e-5}},
     ),
     "pick_place_can": TaskSpec(
         name="pick_place_can",

@@ -29,6 +29,4 @@ def health(request: Request) -> dict:
 
 @router.get("/tasks")
 def tasks() -> dict:
-    return {name: spec.to_dict() | ({"learner_defaults": spec.learner_defaults}
-                                    if spec.learner_defaults else {})
-            for name, spec in TASKS.items()}  # fmt: skip
+    return {name: spec.to_dict() for name, spec in TASKS.items()}

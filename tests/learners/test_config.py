@@ -144,26 +144,3 @@ def test_a_job_runs_its_robots_here_unless_it_leaves_some_to_other_machines():
     assert JobConfig(num_actors=8).robots_here == 8
     assert JobConfig(num_actors=3, local_robots=1).robots_here == 1
     assert JobConfig(num_actors=3, local_robots=0).robots_here == 0
-
-
-def test_a_tasks_learner_defaults_fill_only_what_the_config_leaves_out(tmp_path):
-    """stack's spec sets SAC's ``explore_std`` and ``actor_lr`` (``TaskSpec.learner_defaults``):
-    a stack job gets them unless it sets them (null included), other tasks and other
-    algorithms do not, and a saved config reloads as it ran."""
-    from learners.sac import SACConfig
-    from robot_io.tasks import get_task
-
-    over = get_task("stack").learner_defaults["sac"]
-    assert over and all(SACConfig.model_fields[k].default != v for k, v in over.items())
-    stack = JobConfig(task="stack")
-    assert {k: getattr(stack.learner, k) for k in over} == over
-    assert parse_config(task="stack").learner == stack.learner  # the CLI's way
-    own = JobConfig(task="stack", learner={"explore_std": None, "actor_lr": 3e-4})
-    assert own.learner.explore_std is None and own.learner.actor_lr == 3e-4
-    assert JobConfig(task="stack", learner={"actor_lr": 3e-4}).learner.explore_std == 0.1
-    assert JobConfig(task="lift").learner == SACConfig()
-    assert JobConfig(task="stack", learner={"algo": "bc"}).learner.algo == "bc"
-    stack.save(tmp_path / "job.json")
-    assert JobConfig.load(tmp_path / "job.json") == stack
-    lifted = JobConfig.model_validate({**json.loads(stack.model_dump_json()), "task": "lift"})
-    assert lifted.learner.explore_std == 0.1  # a complete document keeps what it says

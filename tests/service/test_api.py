@@ -98,9 +98,6 @@ def submit(c, dataset: str, steps: int) -> dict:
 def test_bad_specs_are_422s_that_name_the_field(service, lift_demos):
     with service.client() as c:
         assert c.get("/v1/health").json()["ok"] is True
-        tasks = c.get("/v1/tasks").json()  # a task's own learner defaults are shown
-        assert tasks["stack"]["learner_defaults"]["sac"]["explore_std"] == 0.1
-        assert "learner_defaults" not in tasks["lift"]
         r = c.post("/v1/jobs", json={"task": "lift", "steps": "many"})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "steps"]
         r = c.post("/v1/jobs", json={"task": "fly"})
