@@ -23,10 +23,8 @@ near the demos, where the current policy's states may be far from them).
         --steps 15000 --every 2500 --episodes 10 --seed 0 --out runs/calib_lift
 
 The training data are collected as ``hilserve train`` collects them
-(``learners.trainer.training_policy``): with ``--learner '{"explore_std": S}'`` the greedy
-action's pre-squash mean plus Gaussian noise of std ``S`` (stack's own default, its task
-spec's ``learner_defaults``; ``{"explore_std": null, "actor_lr": 1e-4}`` is SAC's sample
-there).
+(``learners.trainer.training_policy``): the policy's own sample, or with ``--learner
+'{"explore_std": S}'`` the greedy action's pre-squash mean plus Gaussian noise of std ``S``.
 
 ``--promote-successes`` adds each successful training episode to the offline (demo)
 buffer, where the BC term and the demo half of each batch see it.
