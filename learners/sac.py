@@ -131,7 +131,9 @@ class SACConfig(Config):
     et al. 2018) explores with N(0, 0.1) on its deterministic action. Measured on stack with
     its 20 demos (docs/BENCHMARKS.md, "Critic calibration"): SAC's sample moves the data off
     the cloned policy and the grasp breaks first (greedy 0.35 -> 0.10-0.25 by 40k); 0.1 with
-    ``actor_lr`` 1e-5 kept it near (0.50-0.75 from 40-65k, both seeds)."""
+    ``actor_lr`` 1e-5 kept it near (0.50-0.75 from 40-65k, both seeds). Through the service
+    (docs/RESULTS.md, seed 0): SAC + demos 64% against the defaults' 46%, but with the
+    simulated human 36% against 64%, so it is not a default."""
     buffer_capacity: int = Field(1_000_000, ge=1, le=100_000_000)
     """Online buffer size (SB3/HIL-SERL default)."""
     obs_norm: bool = True
