@@ -17,7 +17,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from learners.config import JobConfig
+from learners.config import JobConfig, describe_errors
 from service.roles import stop_leftovers
 from service.runner import JobRunner
 from service.settings import Settings
@@ -140,9 +140,8 @@ class Supervisor:
         try:
             spec = JobConfig.model_validate(job.spec)
         except ValidationError as e:  # stored by an older version whose options are gone
-            where = "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
             self.store.update_job(job.id, state=JobState.failed, finished_at=time.time(),
-                                  reason=f"its spec no longer validates ({where})")  # fmt: skip
+                                  reason=f"its spec no longer validates ({describe_errors(e)})")  # fmt: skip
             return
         spec = spec.model_copy(update={"datasets": paths, "warm_start": logs})
         port = self.port_for()

@@ -227,7 +227,7 @@ def test_a_stored_job_whose_spec_no_longer_validates_fails_and_the_next_one_star
         with svc.client() as c:
             stale = wait_job(c, "20200101-000000-0ld000", {"failed", "succeeded"}, 60)
             assert stale["state"] == "failed", stale
-            assert "no longer validates" in stale["reason"] and "bc_std" in stale["reason"]
+            assert "no longer validates (learner.bc_std: unknown key)" in stale["reason"]
             ds = c.post("/v1/datasets", json={"path": str(lift_demos), "task": "lift"}).json()
             job = submit(c, ds["id"], 200)
             assert wait_job(c, job["id"], {"running", "failed"})["state"] == "running"
