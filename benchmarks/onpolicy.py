@@ -42,7 +42,8 @@ METHODS: dict[str, tuple[str, dict]] = {
     "ppo": ("ppo", {}),
     "a2c": ("a2c", {}),
     "a2c gae(0.95)": ("a2c", {"gae_lambda": 0.95}),
-    # PPO's LunarLander horizon (zoo): its greedy episodes ran 500+ steps at gamma 0.995
+    # PPO's LunarLander horizon (zoo): at gamma 0.995 the greedy episodes of a2c gae(0.95)
+    # ran 333-812 steps on average at 1M (hovering); measured worse (docs/BENCHMARKS.md)
     "a2c gamma 0.999 gae(0.98)": ("a2c", {"gamma": 0.999, "gae_lambda": 0.98}),
     "reinforce total return": ("reinforce", {"returns": "total", "baseline": "none"}),
     "reinforce future return": ("reinforce", {"returns": "future", "baseline": "none"}),

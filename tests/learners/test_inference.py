@@ -55,7 +55,7 @@ def test_sample_is_the_tanh_gaussian_of_the_module(layer_norm):
 
 def test_a_fixed_explore_std_replaces_the_learned_one_in_samples_only():
     """``SACConfig.explore_std``: samples are tanh(mean + s * eps) at that s, whatever the
-    actor's own std; the deterministic action and the hybrid's gripper are unchanged."""
+    actor's own std; the deterministic action is unchanged."""
     actor = _actor(False)
     fast = fast_policy(actor, np.random.default_rng(3), explore_std=0.05)
     noise = np.random.default_rng(3)
